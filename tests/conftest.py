@@ -1,0 +1,3 @@
+import hybrid_ppl
+
+hybrid_ppl.enable_x64()
