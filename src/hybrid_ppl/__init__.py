@@ -7,6 +7,8 @@ before touching the library.
 
 import jax
 
+from hybrid_ppl import envs  # noqa: F401  (registers gymnasium ids)
+
 
 def enable_x64() -> None:
     """Switch JAX to float64 (idempotent). The library assumes it throughout."""
@@ -14,4 +16,4 @@ def enable_x64() -> None:
 
 
 __version__ = "0.1.0"
-__all__ = ["enable_x64"]
+__all__ = ["enable_x64", "envs"]
