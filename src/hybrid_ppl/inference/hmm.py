@@ -1,0 +1,478 @@
+"""Sequential message passing over a discrete chain with (optionally) time-varying transitions.
+
+Notation for one sequence (``K`` states, ``T`` steps):
+
+- ``log_pi0 (K,)``: ``log p(z_0)``.
+- ``log_trans (K, K)`` (stationary) or ``(T-1, K, K)``: ``log_trans[t, i, j] = log p(z_{t+1}=j |
+  z_t=i)``; row = from, column = to, each row log-normalised.
+- ``log_lik (T, K)``: ``log_lik[t, k] = log p(y_t | z_t=k, ...)``.
+- ``mask (T,)`` bool, optional: ``False`` marks a missing observation: its likelihood is dropped
+  but the chain still propagates through the step.
+- ``length`` int, optional: steps ``t >= length`` are padding. They contribute nothing: the log
+  marginal is that of the truncated sequence, smoothed / pairwise marginals are exactly 0 there,
+  ``log_filtered`` is ``-inf`` there and Viterbi / sampled paths are ``-1`` there.
+
+Algorithm (scaled forward-backward). Each step's likelihood is shifted by its max,
+``phi[t] = exp(log_lik[t] - m[t])``, and ``A = exp(log_trans)`` is taken once, vectorised, before
+the scans. Forward: ``u_0 = pi0 * phi_0``, ``u_t = (alpha_{t-1} @ A_{t-1}) * phi_t``,
+``c_t = sum(u_t)``, ``alpha_t = u_t / c_t = p(z_t | y_{0:t})`` and
+``log p(y_{0:T-1}) = sum_t (log c_t + m_t)``. Backward: ``beta_{T-1} = 1/K``,
+``beta_t ∝ A_t @ (phi_{t+1} * beta_{t+1})`` normalised to sum 1 at every step (so it neither
+under- nor overflows). Then ``smoothed_t ∝ alpha_t * beta_t`` and
+``pairwise_t[i, j] ∝ alpha_t[i] A_t[i, j] phi_{t+1}[j] beta_{t+1}[j]``, each normalised, computed
+vectorised after the scans. This equals the log-space recursion exactly (up to rounding): every
+quantity in the scans is a normalised probability vector. Viterbi runs in log space
+(max-plus), and sampling draws backwards from ``alpha_t[i] A_t[i, z_{t+1}]``.
+
+Performance notes (measured on the 2-core CPU, see benchmarks/README.md): probability space beats
+``logsumexp`` in the scan; the matrix-vector products are written as broadcast-multiply-sum,
+which XLA fuses; batches are ``vmap`` of the single-sequence kernel, so each scan step works on
+``(N, K)`` arrays.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .validation import check_batch, check_sequence
+
+UNROLL = 4  # lax.scan unroll, measured fastest on the 2-core CPU (benchmarks/README.md)
+
+
+class FilterResult(NamedTuple):
+    """``log_marginal ()``: ``log p(y)``; ``log_filtered (T, K)``: ``log p(z_t | y_{0:t})``.
+
+    Batched functions add a leading ``N`` axis to both.
+    """
+
+    log_marginal: jax.Array
+    log_filtered: jax.Array
+
+
+class Posterior(NamedTuple):
+    """Smoother output for one sequence (batched functions add a leading ``N`` axis).
+
+    - ``log_marginal ()``: ``log p(y)``.
+    - ``log_filtered (T, K)``: ``log p(z_t | y_{0:t})``.
+    - ``smoothed (T, K)``: ``p(z_t | y)`` (probabilities, not logs).
+    - ``pairwise (T-1, K, K)``: ``p(z_t=i, z_{t+1}=j | y)``; ``(K, K)`` (sum over t) when
+      ``sum_pairwise=True``.
+    """
+
+    log_marginal: jax.Array
+    log_filtered: jax.Array
+    smoothed: jax.Array
+    pairwise: jax.Array
+
+
+# =========================================================================== kernels (no checks)
+
+
+def _prepare(log_lik, mask, length):
+    """``valid (T,)`` (t < length) and ``ll (T, K)`` (0 at missing / padded steps)."""
+    T = log_lik.shape[0]
+    valid = jnp.ones((T,), bool) if length is None else jnp.arange(T) < length
+    observed = valid if mask is None else valid & mask
+    return valid, jnp.where(observed[:, None], log_lik, 0.0)
+
+
+def _neutral_padding(log_trans, valid):
+    """Time-varying ``log_trans (T-1, K, K)`` with padded transitions set to 0 (all-ones)."""
+    return jnp.where(valid[1:, None, None], log_trans, 0.0)
+
+
+def _scaled_likelihoods(ll):
+    """``ll (T, K)`` -> ``phi (T, K)`` with max 1 per step, ``m (T,)`` the shifts."""
+    m = lax.stop_gradient(jnp.max(ll, axis=-1))
+    m = jnp.where(jnp.isfinite(m), m, 0.0)
+    return jnp.exp(ll - m[:, None]), m
+
+
+def _vecmat(a, A):
+    """``a (K,) @ A (K, K)`` as a fusable broadcast-multiply-sum."""
+    return jnp.sum(a[:, None] * A, axis=0)
+
+
+def _matvec(A, v):
+    """``A (K, K) @ v (K,)`` as a fusable broadcast-multiply-sum."""
+    return jnp.sum(A * v[None, :], axis=1)
+
+
+def _forward(pi0, A, phi, unroll, valid=None):
+    """Scaled forward pass. ``pi0 (K,)``, ``A (K, K)`` or ``(T-1, K, K)``, ``phi (T, K)``,
+    ``valid (T,)`` or None (time-varying ``A`` is replaced by all-ones at padded steps, inside
+    the scan body: cheaper than a separate vectorised select).
+
+    Returns ``alpha (T, K)`` (filtered probabilities) and ``c (T,)`` (step normalisers).
+    """
+
+    def normalise(u):
+        c = jnp.sum(u)
+        return u / jnp.where(c > 0, c, 1.0), c
+
+    a0, c0 = normalise(pi0 * phi[0])
+    if A.ndim == 2:
+
+        def step(a, phi_t):
+            a, c = normalise(_vecmat(a, A) * phi_t)
+            return a, (a, c)
+
+        xs = phi[1:]
+    else:
+
+        def step(a, x):
+            A_t, phi_t, v_t = x
+            if v_t is not None:
+                A_t = jnp.where(v_t, A_t, 1.0)
+            a, c = normalise(_vecmat(a, A_t) * phi_t)
+            return a, (a, c)
+
+        xs = (A, phi[1:], None if valid is None else valid[1:])
+    _, (alpha, c) = lax.scan(step, a0, xs, unroll=unroll)
+    return jnp.concatenate([a0[None], alpha]), jnp.concatenate([c0[None], c])
+
+
+def _backward(A, phi, valid, unroll):
+    """Self-normalised backward pass. ``A (K, K)`` or ``(T-1, K, K)``, ``phi (T, K)``,
+    ``valid (T,)``. Returns ``beta (T, K)``, each row summing to 1, uniform for t >= length-1.
+    """
+    T, K = phi.shape
+    uniform = jnp.full((K,), 1.0 / K, phi.dtype)
+    pad = ~valid[1:]  # (T-1,): beta_t must be uniform iff t >= length-1 iff not valid[t+1]
+
+    def bstep(b_next, A_t, phi_next, pad_t):
+        b = _matvec(A_t, phi_next * b_next)
+        s = jnp.sum(b)
+        b = b / jnp.where(s > 0, s, 1.0)
+        b = jnp.where(pad_t, uniform, b)
+        return b, b
+
+    if A.ndim == 2:
+
+        def step(b_next, x):
+            return bstep(b_next, A, *x)
+
+        xs = (phi[1:], pad)
+    else:
+
+        def step(b_next, x):
+            return bstep(b_next, *x)
+
+        xs = (A, phi[1:], pad)
+    _, beta = lax.scan(step, uniform, xs, reverse=True, unroll=unroll)
+    return jnp.concatenate([beta, uniform[None]])
+
+
+def _normalise(x, axes):
+    s = jnp.sum(x, axis=axes, keepdims=True)
+    return x / jnp.where(s > 0, s, 1.0)
+
+
+def filter_kernel(log_pi0, log_trans, log_lik, mask=None, length=None, unroll=UNROLL):
+    """Unchecked forward filter for one sequence (see :func:`forward_filter`)."""
+    valid, ll = _prepare(log_lik, mask, length)
+    phi, m = _scaled_likelihoods(ll)
+    v = None if length is None else valid
+    alpha, c = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, unroll, v)
+    log_marginal = jnp.sum(jnp.where(valid, jnp.log(c) + m, 0.0))
+    log_filtered = jnp.where(valid[:, None], jnp.log(alpha), -jnp.inf)
+    return FilterResult(log_marginal, log_filtered)
+
+
+def smoother_kernel(
+    log_pi0, log_trans, log_lik, mask=None, length=None, sum_pairwise=False, unroll=UNROLL
+):
+    """Unchecked forward-backward smoother for one sequence (see :func:`smoother`)."""
+    valid, ll = _prepare(log_lik, mask, length)
+    phi, m = _scaled_likelihoods(ll)
+    A = jnp.exp(log_trans)
+    alpha, c = _forward(jnp.exp(log_pi0), A, phi, unroll, None if length is None else valid)
+    beta = _backward(A, phi, valid, unroll)
+    log_marginal = jnp.sum(jnp.where(valid, jnp.log(c) + m, 0.0))
+    log_filtered = jnp.where(valid[:, None], jnp.log(alpha), -jnp.inf)
+    smoothed = jnp.where(valid[:, None], _normalise(alpha * beta, -1), 0.0)
+    v = (phi * beta)[1:]  # (T-1, K)
+    a = alpha[:-1]  # (T-1, K)
+    pair_valid = valid[1:]  # transition t -> t+1 is real iff t+1 < length
+    if sum_pairwise and A.ndim == 2:
+        # sum_t a_t[i] A[i,j] v_t[j] / Z_t with Z_t = a_t @ A @ v_t: no (T-1, K, K) array.
+        Z = jnp.sum(a * (v @ A.T), axis=-1)
+        w = jnp.where(pair_valid, 1.0 / jnp.where(Z > 0, Z, 1.0), 0.0)
+        pairwise = A * ((a * w[:, None]).T @ v)
+    else:
+        At = A if A.ndim == 3 else A[None]
+        pw = _normalise(a[:, :, None] * At * v[:, None, :], (-2, -1))
+        pw = jnp.where(pair_valid[:, None, None], pw, 0.0)
+        pairwise = jnp.sum(pw, axis=0) if sum_pairwise else pw
+    return Posterior(log_marginal, log_filtered, smoothed, pairwise)
+
+
+def viterbi_kernel(log_pi0, log_trans, log_lik, mask=None, length=None):
+    """Unchecked Viterbi for one sequence (see :func:`viterbi`)."""
+    T, K = log_lik.shape
+    if log_trans.ndim == 2:
+        log_trans = jnp.broadcast_to(log_trans, (T - 1, K, K))
+    valid, ll = _prepare(log_lik, mask, length)
+    log_trans = _neutral_padding(log_trans, valid)  # neutral for max-product as well
+
+    def fwd(delta, x):
+        lt, ll_t = x
+        scores = delta[:, None] + lt  # (from, to)
+        return jnp.max(scores, axis=0) + ll_t, jnp.argmax(scores, axis=0)
+
+    delta, ptrs = lax.scan(fwd, log_pi0 + ll[0], (log_trans, ll[1:]))
+    z_last = jnp.argmax(delta)
+
+    def back(z_next, ptr):
+        z = ptr[z_next]
+        return z, z
+
+    _, path = lax.scan(back, z_last, ptrs, reverse=True)
+    path = jnp.concatenate([path, z_last[None]]).astype(jnp.int32)
+    return jnp.where(valid, path, -1)
+
+
+def sample_kernel(key, log_pi0, log_trans, log_lik, mask=None, length=None, num_samples=None):
+    """Unchecked forward-filter-backward-sample for one sequence (see :func:`sample_posterior`)."""
+    T, K = log_lik.shape
+    if log_trans.ndim == 2:
+        log_trans = jnp.broadcast_to(log_trans, (T - 1, K, K))
+    valid, ll = _prepare(log_lik, mask, length)
+    log_trans = _neutral_padding(log_trans, valid)
+    phi, _ = _scaled_likelihoods(ll)
+    alpha, _ = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, UNROLL)
+    log_alpha = jnp.log(alpha)
+
+    def one(key):
+        keys = jax.random.split(key, T)
+        z_last = jax.random.categorical(keys[-1], log_alpha[-1])
+
+        def back(z_next, x):
+            la, lt, k = x
+            z = jax.random.categorical(k, la + lt[:, z_next])
+            return z, z
+
+        _, path = lax.scan(back, z_last, (log_alpha[:-1], log_trans, keys[:-1]), reverse=True)
+        path = jnp.concatenate([path, z_last[None]]).astype(jnp.int32)
+        return jnp.where(valid, path, -1)
+
+    if num_samples is None:
+        return one(key)
+    return jax.vmap(one)(jax.random.split(key, num_samples))
+
+
+# =========================================================================== public API
+
+
+@partial(jax.jit, static_argnames=("sum_pairwise",))
+def _smoother_jit(log_pi0, log_trans, log_lik, mask, length, sum_pairwise):
+    return smoother_kernel(log_pi0, log_trans, log_lik, mask, length, sum_pairwise)
+
+
+@jax.jit
+def _filter_jit(log_pi0, log_trans, log_lik, mask, length):
+    return filter_kernel(log_pi0, log_trans, log_lik, mask, length)
+
+
+def forward_filter(log_pi0, log_trans, log_lik, mask=None, length=None) -> FilterResult:
+    """Forward filter (scaled, probability space; see module docstring).
+
+    Args:
+      log_pi0: ``(K,)`` log initial distribution.
+      log_trans: ``(K, K)`` or ``(T-1, K, K)``; ``log_trans[t]`` is the step t -> t+1.
+      log_lik: ``(T, K)`` per-state log-likelihoods; ``-inf`` allowed, NaN never.
+      mask: optional ``(T,)`` bool; ``False`` = missing observation (no likelihood).
+      length: optional int in ``[1, T]``; steps ``t >= length`` are padding.
+
+    Returns:
+      ``FilterResult(log_marginal (), log_filtered (T, K))``.
+    """
+    args = check_sequence(log_pi0, log_trans, log_lik, mask, length)
+    return _filter_jit(*args)
+
+
+def smoother(
+    log_pi0, log_trans, log_lik, mask=None, length=None, *, sum_pairwise=False
+) -> Posterior:
+    """Forward-backward smoother with pairwise marginals (arguments as :func:`forward_filter`).
+
+    Returns ``Posterior(log_marginal (), log_filtered (T, K), smoothed (T, K),
+    pairwise (T-1, K, K))``; with ``sum_pairwise=True`` the pairwise field is the sum over t,
+    ``(K, K)`` (expected transition counts for a stationary M-step; cheaper for a stationary
+    ``log_trans`` since no ``(T-1, K, K)`` array is formed).
+    """
+    args = check_sequence(log_pi0, log_trans, log_lik, mask, length)
+    return _smoother_jit(*args, sum_pairwise=sum_pairwise)
+
+
+def backward_messages(log_trans, log_lik, mask=None, length=None) -> jax.Array:
+    """Normalised backward messages ``log beta (T, K)``.
+
+    ``beta_t(k) ∝ p(y_{t+1:T-1} | z_t = k)``, normalised so that ``logsumexp(log_beta[t]) = 0``
+    (``log beta_{T-1}`` and every padded step are ``-log K``).
+    """
+    K = jnp.shape(log_lik)[-1]
+    lp0 = jnp.full((K,), -jnp.log(K)) if K else jnp.zeros((0,))
+    _, log_trans, log_lik, mask, length = check_sequence(lp0, log_trans, log_lik, mask, length)
+    return _backward_jit(log_trans, log_lik, mask, length)
+
+
+@jax.jit
+def _backward_jit(log_trans, log_lik, mask, length):
+    valid, ll = _prepare(log_lik, mask, length)
+    phi, _ = _scaled_likelihoods(ll)
+    return jnp.log(_backward(jnp.exp(log_trans), phi, valid, UNROLL))
+
+
+def viterbi(log_pi0, log_trans, log_lik, mask=None, length=None) -> jax.Array:
+    """Most likely state path ``argmax_z p(z | y)``, ``(T,)`` int32 (``-1`` at padded steps).
+
+    Max-plus recursion in log space; ties go to the lowest state index.
+    """
+    args = check_sequence(log_pi0, log_trans, log_lik, mask, length)
+    return _viterbi_jit(*args)
+
+
+_viterbi_jit = jax.jit(viterbi_kernel)
+
+
+def sample_posterior(
+    key, log_pi0, log_trans, log_lik, mask=None, length=None, num_samples=None
+) -> jax.Array:
+    """Posterior state paths by forward-filter-backward-sample.
+
+    Draws ``z_{T-1} ~ p(z_{T-1} | y)`` then ``z_t ~ p(z_t | z_{t+1}, y_{0:t}) ∝ alpha_t[i]
+    A_t[i, z_{t+1}]``. Returns ``(T,)`` int32, or ``(num_samples, T)``; ``-1`` at padded steps.
+    """
+    args = check_sequence(log_pi0, log_trans, log_lik, mask, length)
+    if num_samples is not None and (int(num_samples) != num_samples or num_samples < 1):
+        raise ValueError(f"num_samples: expected a positive int or None; got {num_samples!r}")
+    return _sample_jit(key, *args, num_samples=num_samples)
+
+
+_sample_jit = jax.jit(sample_kernel, static_argnames=("num_samples",))
+
+
+# --------------------------------------------------------------------------- online update
+
+
+def filter_step(log_belief, log_trans_t, log_lik_t):
+    """One online filter update: predict with the transition, then condition on the likelihood.
+
+    Args:
+      log_belief: ``(K,)`` ``log p(z_{t-1} | y_{0:t-1})``.
+      log_trans_t: ``(K, K)`` ``log p(z_t = j | z_{t-1} = i)`` (the transition *into* step t).
+      log_lik_t: ``(K,)`` ``log p(y_t | z_t)``.
+
+    Returns:
+      ``(log_normaliser (), new_log_belief (K,))`` with ``log_normaliser = log p(y_t | y_{0:t-1})``
+      and ``new_log_belief = log p(z_t | y_{0:t})``. Start a sequence with :func:`filter_start`;
+      :func:`filter_start` then repeated :func:`filter_step` reproduces :func:`forward_filter`.
+    """
+    log_belief = jnp.asarray(log_belief)
+    K = log_belief.shape[-1] if log_belief.ndim else 0
+    _check_step_shapes(log_belief, log_trans_t, log_lik_t, K)
+    pred = jax.nn.logsumexp(log_belief[:, None] + log_trans_t, axis=0)
+    return _condition(pred, jnp.asarray(log_lik_t))
+
+
+def filter_start(log_pi0, log_lik_0):
+    """First online update (no transition): ``(log p(y_0), log p(z_0 | y_0))``."""
+    log_pi0 = jnp.asarray(log_pi0)
+    K = log_pi0.shape[-1] if log_pi0.ndim else 0
+    _check_step_shapes(log_pi0, None, log_lik_0, K, first="log_pi0")
+    return _condition(log_pi0, jnp.asarray(log_lik_0))
+
+
+def _condition(log_pred, log_lik_t):
+    u = log_pred + log_lik_t
+    log_norm = jax.nn.logsumexp(u)
+    return log_norm, u - log_norm
+
+
+def _check_step_shapes(first_arr, log_trans_t, log_lik_t, K, first="log_belief"):
+    if first_arr.ndim != 1 or K < 1:
+        raise ValueError(f"{first}: expected shape (K,); got {tuple(first_arr.shape)}")
+    if log_trans_t is not None and jnp.shape(log_trans_t) != (K, K):
+        raise ValueError(
+            f"log_trans_t: expected shape (K, K) with K={K}; got {tuple(jnp.shape(log_trans_t))}"
+        )
+    if jnp.shape(log_lik_t) != (K,):
+        raise ValueError(
+            f"log_lik_t: expected shape (K,) with K={K}; got {tuple(jnp.shape(log_lik_t))}"
+        )
+
+
+# =========================================================================== batches
+
+
+def _batch_axes(log_pi0, log_trans, mask, lengths):
+    return (
+        0 if log_pi0.ndim == 2 else None,
+        0 if log_trans.ndim == 4 else None,
+        0,
+        None if mask is None else 0,
+        None if lengths is None else 0,
+    )
+
+
+@partial(jax.jit, static_argnames=("sum_pairwise",))
+def _smoother_batch_jit(log_pi0, log_trans, log_lik, lengths, mask, sum_pairwise):
+    axes = _batch_axes(log_pi0, log_trans, mask, lengths)
+    f = partial(smoother_kernel, sum_pairwise=sum_pairwise)
+    return jax.vmap(f, in_axes=axes)(log_pi0, log_trans, log_lik, mask, lengths)
+
+
+@jax.jit
+def _filter_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
+    axes = _batch_axes(log_pi0, log_trans, mask, lengths)
+    return jax.vmap(filter_kernel, in_axes=axes)(log_pi0, log_trans, log_lik, mask, lengths)
+
+
+@jax.jit
+def _viterbi_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
+    axes = _batch_axes(log_pi0, log_trans, mask, lengths)
+    return jax.vmap(viterbi_kernel, in_axes=axes)(log_pi0, log_trans, log_lik, mask, lengths)
+
+
+def smoother_batch(
+    log_pi0, log_trans, log_lik, lengths=None, mask=None, *, sum_pairwise=False
+) -> Posterior:
+    """Smoother over a padded batch of sequences (the EM E-step); jittable, one fused program.
+
+    Args:
+      log_pi0: ``(K,)`` shared or ``(N, K)``.
+      log_trans: ``(K, K)`` shared stationary or ``(N, T-1, K, K)`` time-varying.
+      log_lik: ``(N, T, K)``.
+      lengths: optional ``(N,)`` int in ``[1, T]``; steps ``t >= lengths[n]`` are padding and
+        contribute nothing (smoothed / pairwise exactly 0 there, so sufficient statistics can be
+        summed over the padded arrays).
+      mask: optional ``(N, T)`` bool, ``False`` = missing observation.
+      sum_pairwise: if True, ``pairwise`` is summed over t: ``(N, K, K)``.
+
+    Returns:
+      ``Posterior(log_marginal (N,), log_filtered (N, T, K), smoothed (N, T, K),
+      pairwise (N, T-1, K, K) or (N, K, K))``.
+    """
+    args = check_batch(log_pi0, log_trans, log_lik, lengths, mask)
+    return _smoother_batch_jit(*args, sum_pairwise=sum_pairwise)
+
+
+def filter_batch(log_pi0, log_trans, log_lik, lengths=None, mask=None) -> FilterResult:
+    """Forward filter over a padded batch (arguments as :func:`smoother_batch`).
+
+    Returns ``FilterResult(log_marginal (N,), log_filtered (N, T, K))``.
+    """
+    args = check_batch(log_pi0, log_trans, log_lik, lengths, mask)
+    return _filter_batch_jit(*args)
+
+
+def viterbi_batch(log_pi0, log_trans, log_lik, lengths=None, mask=None) -> jax.Array:
+    """Viterbi paths over a padded batch, ``(N, T)`` int32, ``-1`` at padded steps."""
+    args = check_batch(log_pi0, log_trans, log_lik, lengths, mask)
+    return _viterbi_batch_jit(*args)
