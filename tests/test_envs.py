@@ -50,6 +50,7 @@ def pendulum_data():
 # ---------------------------------------------------------------- gymnasium API
 
 
+@pytest.mark.filterwarnings("ignore:.*maximum and minimum values are equal")
 @pytest.mark.parametrize(("env_id", "observation"), COMBOS)
 def test_check_env_passes(env_id, observation):
     env = gymnasium.make(env_id, observation=observation)
@@ -212,14 +213,15 @@ def test_deterministic_step_is_differentiable(system, x, u):
     params = system.Params()
     x, u = jnp.asarray(x), jnp.asarray(u)
     jac_x, jac_u = jax.jit(jax.jacfwd(system.step, argnums=(1, 2)))(params, x, u)
+    step = jax.jit(system.step)
     eps = 1e-6
 
     def central(fn, z):
         cols = [(fn(z + eps * e) - fn(z - eps * e)) / (2 * eps) for e in jnp.eye(z.shape[0])]
         return jnp.stack(cols, axis=-1)
 
-    np.testing.assert_allclose(jac_x, central(lambda z: system.step(params, z, u), x), atol=1e-7)
-    np.testing.assert_allclose(jac_u, central(lambda z: system.step(params, x, z), u), atol=1e-7)
+    np.testing.assert_allclose(jac_x, central(lambda z: step(params, z, u), x), atol=1e-7)
+    np.testing.assert_allclose(jac_u, central(lambda z: step(params, x, z), u), atol=1e-7)
     assert np.abs(jac_u).max() > 1e-3
     # the clip: an action beyond umax has zero derivative
     big = jnp.asarray([2 * params.umax])
@@ -257,7 +259,7 @@ def test_trig_observation_and_deterministic_transitions():
                            observation="trig", params=params)
     assert data.obs.shape == (4, 50, 5)
     np.testing.assert_allclose(data.obs[..., 1] ** 2 + data.obs[..., 2] ** 2, 1.0, atol=1e-14)
-    step = jax.vmap(jax.vmap(cartpole.step, (None, 0, 0)), (None, 0, 0))
+    step = jax.jit(jax.vmap(jax.vmap(cartpole.step, (None, 0, 0)), (None, 0, 0)))
     np.testing.assert_allclose(
         data.state[:, 1:], step(params, data.state[:, :-1], data.act[:, :-1]), rtol=0, atol=1e-12
     )
@@ -266,6 +268,10 @@ def test_trig_observation_and_deterministic_transitions():
 
 def _feedback(key, x, t):
     return -3.0 * x[:1] - x[-1:]
+
+
+def _linear(key, x, t, gain, offset):
+    return -gain @ x + offset[t]
 
 
 def _ramp(key, x, t):
@@ -290,6 +296,25 @@ def test_rollout_of_policies():
         rollout("pendulum", "not a policy", seed=0, num_rollouts=1, num_steps=5)
 
 
+def test_policy_args_are_traced_not_recompiled():
+    from hybrid_ppl.envs.collect import _batch
+
+    offsets = np.linspace(-1.0, 1.0, 30)[:, None]
+    results = []
+    for gain in (1.0, 2.0):
+        args = (np.array([[gain, 0.5]]), offsets)
+        results.append(rollout("pendulum", _linear, seed=1, num_rollouts=2, num_steps=30,
+                               policy_args=args))
+        if gain == 1.0:
+            cache_size = _batch._cache_size()
+    assert _batch._cache_size() == cache_size
+    for gain, data in zip((1.0, 2.0), results, strict=True):
+        u = -gain * data.obs[..., :1] - 0.5 * data.obs[..., 1:] + offsets[None]
+        np.testing.assert_allclose(data.act, np.clip(u, -2.5, 2.5), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="policy_args"):
+        rollout("pendulum", _linear, seed=1, num_rollouts=2, num_steps=30, policy_args=1.0)
+
+
 def test_simulate_is_a_pure_jax_function():
     params = _deterministic(pendulum.Params())
 
@@ -308,13 +333,14 @@ def test_simulate_is_a_pure_jax_function():
 
 
 def test_reproducible_seeds_and_bit_exact_save_load(tmp_path):
-    a = random_rollouts("cartpole", seed=5, num_rollouts=3, num_steps=20)
-    b = random_rollouts("cartpole", seed=5, num_rollouts=3, num_steps=20)
-    c = random_rollouts("cartpole", seed=6, num_rollouts=3, num_steps=20)
+    kw = dict(num_steps=50, observation="trig")  # the shapes compiled in the test above
+    a = random_rollouts("cartpole", seed=5, num_rollouts=4, **kw)
+    b = random_rollouts("cartpole", seed=5, num_rollouts=4, **kw)
+    c = random_rollouts("cartpole", seed=6, num_rollouts=4, **kw)
     for name in ("obs", "act", "state"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert not np.allclose(a.state, c.state)
-    fewer = random_rollouts("cartpole", seed=5, num_rollouts=2, num_steps=20)
+    fewer = random_rollouts("cartpole", seed=5, num_rollouts=2, **kw)
     np.testing.assert_array_equal(fewer.state, a.state[:2])  # rollout i depends on (seed, i)
     path = a.save(tmp_path / "cartpole.npz")
     loaded = Dataset.load(path)
@@ -324,7 +350,7 @@ def test_reproducible_seeds_and_bit_exact_save_load(tmp_path):
     assert loaded.meta == a.meta
     assert loaded.meta["versions"]["hybrid_ppl"] == hybrid_ppl.__version__
     assert loaded.meta["protocol"]["exploration"].startswith("u ~ U[-umax, umax]")
-    keyed = random_rollouts("cartpole", seed=jax.random.key(5), num_rollouts=3, num_steps=20)
+    keyed = random_rollouts("cartpole", seed=jax.random.key(5), num_rollouts=4, **kw)
     np.testing.assert_array_equal(keyed.state, a.state)
     assert keyed.meta["seed"] is None and len(keyed.meta["key_data"]) == 2
     sub = a.subset([2, 0])

@@ -22,6 +22,13 @@ import jax.numpy as jnp
 OBSERVATIONS = ("joint", "trig")
 
 
+def ensure_x64() -> None:
+    """The library computes in float64 (see :func:`hybrid_ppl.enable_x64`)."""
+    import hybrid_ppl
+
+    hybrid_ppl.enable_x64()
+
+
 def wrap(angle: jax.Array) -> jax.Array:
     """Map angles to ``[-pi, pi)``."""
     return jnp.mod(angle + jnp.pi, 2.0 * jnp.pi) - jnp.pi

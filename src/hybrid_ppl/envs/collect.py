@@ -9,7 +9,8 @@ consequence is not. The ball records a zero action (``U = 1``).
 Policies are pure JAX functions ``policy(key, x, t) -> action (U,)`` on ONE rollout, where ``x``
 is the observation ``(D,)`` (``feed="obs"``, default) or the raw state ``(S,)``
 (``feed="state"``), ``t`` an int32 time index and ``key`` a fresh key per step. They are vmapped
-over rollouts and jitted (pass the same function object to reuse the compilation).
+over rollouts and jitted; the compilation is reused for the same function object, so pass
+changing parameters (gains, network weights) as ``policy_args``: ``policy(key, x, t, *args)``.
 
 Seeds: rollout ``i`` of a dataset seeded ``s`` uses key ``fold_in(key(s), i)`` (so the first ``n``
 rollouts do not depend on ``num_rollouts``, and ``JaxEnv.reset(seed=s)`` replays rollout 0).
@@ -32,12 +33,12 @@ _EXPLORE = "uniform"
 
 
 def simulate(system, params, key, policy, num_steps: int, *, observation: str = "joint",
-             init: str = "global", init_state=None, feed: str = "obs"):
+             init: str = "global", init_state=None, feed: str = "obs", policy_args=()):
     """One rollout as a pure JAX function (jit / vmap / grad it freely).
 
     Args:
         system: a system module; params: its ``Params``; key: the rollout's key.
-        policy: ``policy(key, x, t) -> (U,)``; num_steps: ``T`` (static).
+        policy: ``policy(key, x, t, *policy_args) -> (U,)``; num_steps: ``T`` (static).
         init_state: optional ``(S,)`` initial state (else ``system.reset(..., init)``).
 
     Returns:
@@ -49,7 +50,7 @@ def simulate(system, params, key, policy, num_steps: int, *, observation: str = 
     def body(x, t):
         k_policy, k_noise = base.step_keys(k_steps, t)
         o = system.observe(x, observation)
-        u = base.clip_action(params, policy(k_policy, o if feed == "obs" else x, t))
+        u = base.clip_action(params, policy(k_policy, o if feed == "obs" else x, t, *policy_args))
         return base.noisy_step(system, params, k_noise, x, u), (x, o, u)
 
     _, (states, obs, act) = jax.lax.scan(body, x0, jnp.arange(num_steps, dtype=jnp.int32))
@@ -58,7 +59,7 @@ def simulate(system, params, key, policy, num_steps: int, *, observation: str = 
 
 @partial(jax.jit, static_argnames=("system", "policy", "num_steps", "observation", "init", "feed"))
 def _batch(system, policy, num_steps, observation, init, feed, params, keys, init_states,
-           actions):
+           actions, policy_args):
     def one(key, x0, acts):
         if policy == _EXPLORE:
             def pol(k, x, t):
@@ -71,7 +72,8 @@ def _batch(system, policy, num_steps, observation, init, feed, params, keys, ini
         else:
             pol = policy
         return simulate(system, params, key, pol, num_steps, observation=observation,
-                        init=init, init_state=x0, feed=feed)
+                        init=init, init_state=x0, feed=feed,
+                        policy_args=policy_args if pol is policy else ())
 
     return jax.vmap(one)(keys, init_states, actions)
 
@@ -81,9 +83,10 @@ def _meta_value(x):
 
 
 def _collect(env, seed, num_rollouts, num_steps, *, observation, init, params, init_state,
-             feed, policy, actions, policy_name) -> "Dataset":
+             feed, policy, actions, policy_name, policy_args=()) -> "Dataset":
     from hybrid_ppl.envs import get_system
 
+    base.ensure_x64()
     system = get_system(env)
     base.check_observation(system, observation)
     base.check_init(system, init)
@@ -105,15 +108,14 @@ def _collect(env, seed, num_rollouts, num_steps, *, observation, init, params, i
         init_state = jnp.asarray(init_state)
     keys = jax.vmap(lambda i: base.episode_key(key0, i))(jnp.arange(num_rollouts))
     states, obs, act = _batch(system, policy, num_steps, observation, init, feed, params, keys,
-                              init_state, actions)
+                              init_state, actions, tuple(policy_args))
     meta = {
         "env": system.NAME,
         "env_id": system.ENV_ID,
         "observation": observation,
         "init": "given" if init_state is not None else init,
         "seed": seed if isinstance(seed, int) else None,
-        "key_data": None if isinstance(seed, int) else np.asarray(
-            jax.random.key_data(key0)).tolist(),
+        "key_data": None if isinstance(seed, int) else _key_data(key0),
         "num_rollouts": num_rollouts,
         "num_steps": num_steps,
         "dt": float(params.dt),
@@ -150,14 +152,21 @@ def random_rollouts(env, seed, num_rollouts: int = 25, num_steps: int | None = N
 
 def rollout(env, policy, seed, num_rollouts: int, num_steps: int | None = None, *,
             observation: str = "joint", init: str = "global", params=None, init_state=None,
-            feed: str = "obs") -> "Dataset":
-    """Closed-loop rollouts of ``policy(key, x, t) -> (U,)`` (see the module docstring)."""
+            feed: str = "obs", policy_args=()) -> "Dataset":
+    """Closed-loop rollouts of ``policy(key, x, t, *policy_args) -> (U,)``.
+
+    ``x`` is the observation (``feed="obs"``) or the raw state (``feed="state"``); the other
+    arguments are those of :func:`random_rollouts`. ``policy_args`` (a tuple of arrays / pytrees,
+    shared by all rollouts) are traced, so new values do not recompile.
+    """
     if not callable(policy):
         raise ValueError(f"policy must be callable policy(key, x, t), got {type(policy).__name__}")
+    if not isinstance(policy_args, tuple | list):
+        raise ValueError(f"policy_args must be a tuple, got {type(policy_args).__name__}")
     name = getattr(policy, "__qualname__", type(policy).__name__)
     return _collect(env, seed, num_rollouts, num_steps, observation=observation, init=init,
                     params=params, init_state=init_state, feed=feed, policy=policy,
-                    actions=None, policy_name=name)
+                    actions=None, policy_name=name, policy_args=policy_args)
 
 
 def open_loop(env, actions, seed, *, observation: str = "joint", init: str = "global",
@@ -174,6 +183,12 @@ def open_loop(env, actions, seed, *, observation: str = "joint", init: str = "gl
     return _collect(env, seed, a.shape[0], a.shape[1], observation=observation, init=init,
                     params=params, init_state=init_state, feed="obs", policy=None,
                     actions=jnp.asarray(a), policy_name="open_loop")
+
+
+def _key_data(key) -> list[int]:
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return np.asarray(key).ravel().tolist()
 
 
 def _positive_int(value, name: str) -> int:

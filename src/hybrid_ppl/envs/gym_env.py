@@ -59,6 +59,7 @@ class JaxEnv(gymnasium.Env):
                  render_mode=None):
         from hybrid_ppl.envs import get_system
 
+        base.ensure_x64()
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (no rendering), got {render_mode!r}")
         self.system = get_system(system)
