@@ -1,0 +1,71 @@
+"""EM benchmark (issue 3): pendulum, trig observations, 10 rollouts x 250 steps, K=5, neural
+transitions (one hidden layer of 24). Prints compile time, time per EM iteration after compile,
+and the held-out log likelihood per step on 5 fresh rollouts after 50 iterations.
+
+    .venv/bin/python benchmarks/bench_em.py [--iters 50] [--steps 20] [--restarts 1]
+"""
+
+import argparse
+import platform
+import time
+
+import jax
+import numpy as np
+
+import hybrid_ppl as hp
+from hybrid_ppl.fit.em import EMState, em_step, kmeans_init
+
+hp.enable_x64()
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--iters", type=int, default=50)
+    ap.add_argument("--steps", type=int, default=None, help="Adam steps per transition M-step")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    train = hp.envs.random_rollouts("pendulum", seed=args.seed, num_rollouts=10, num_steps=250,
+                                    observation="trig")
+    test = hp.envs.random_rollouts("pendulum", seed=args.seed + 1000, num_rollouts=5,
+                                   num_steps=250, observation="trig")
+    kw = {} if args.steps is None else {"num_steps": args.steps}
+    spec = hp.RARHMM(5, 3, 1, transitions=hp.components.Neural((24,), **kw))
+    batch = spec.batch(train.obs, train.act)
+    spec = spec.standardized(batch)
+    d = spec.design(batch)
+
+    params = jax.jit(lambda k: kmeans_init(spec, d, k))(jax.random.key(args.seed))
+    trans = {k: v for k, v in params.items() if k.startswith("trans")}
+    state = EMState(params, spec.transitions.init_opt(trans), np.array(-np.inf),
+                    np.array(False), np.array(False))
+    step = jax.jit(lambda s: em_step(spec, d, 0.0, s))
+    t0 = time.perf_counter()
+    compiled = step.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    state, _ = compiled(state)
+    jax.block_until_ready(state)
+    times, hist = [], []
+    for _ in range(args.iters - 1):
+        t0 = time.perf_counter()
+        state, obj = compiled(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+        hist.append(float(obj))
+    fit = hp.FitResult(spec=spec, params=state.params, history=np.array(hist))
+    T = test.obs.shape[1]
+    ll = fit.log_likelihood(test.obs, test.act).sum() / (test.obs.shape[0] * T)
+    ll_train = fit.log_likelihood(train.obs, train.act).sum() / (10 * T)
+    print(f"machine: {platform.processor() or platform.machine()}, {jax.device_count()} "
+          f"{jax.devices()[0].platform} device(s), jax {jax.__version__}")
+    print("| quantity | value |\n|---|---|")
+    print(f"| compile (one EM iteration) | {compile_s:.2f} s |")
+    print(f"| time per EM iteration (median of {len(times)}) | {1e3 * np.median(times):.2f} ms |")
+    print(f"| time per EM iteration (min) | {1e3 * np.min(times):.2f} ms |")
+    print(f"| train log-lik per step after {args.iters} iters | {ll_train:.3f} |")
+    print(f"| held-out log-lik per step (5 x 250) | {ll:.3f} |")
+    print(f"| objective non-decreasing | {bool(np.all(np.diff(hist) >= -1e-8 * abs(hist[-1])))} |")
+
+
+if __name__ == "__main__":
+    main()

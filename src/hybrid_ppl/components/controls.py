@@ -1,0 +1,81 @@
+"""Closed-loop (endogenous) controls: ``u_t | z_t, x_t ~ N(K_z phi(x_t) + sum_m H_{z,m} x_{t-m}
++ k_z, Sigma_z)`` for t >= M (M = lags; the first M actions are conditioned on).
+
+Stored as ``ctrl_weights (K, U, G)`` over ``G_t = [phi(x_t), x_{t-1}, ..., x_{t-M}, 1]`` with
+``phi`` the identity (degree 1) or all monomials up to ``degree``, and ``ctrl_cov (K, U, U)``.
+Its likelihood enters the forward-backward pass, so dynamics and controllers are inferred jointly.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+
+from .regression import GaussianRegression
+
+_PREFIX = "ctrl"
+
+
+@dataclass(frozen=True)
+class LinearFeedback:
+    """Args: degree of phi; lags M (0 = Markovian, 1 = the paper's 1-step auto-regressive);
+    affine (include k); prior."""
+
+    degree: int = 1
+    lags: int = 0
+    affine: bool = True
+    prior: GaussianRegression = field(
+        default_factory=lambda: GaussianRegression(noise_scale=1e-4)
+    )
+
+    def __post_init__(self):
+        if not (self.degree >= 1 and self.lags >= 0):
+            raise ValueError(f"degree/lags: expected >= 1 and >= 0, got {self.degree}, {self.lags}")
+
+    def phi(self, x):
+        """Polynomial features of the state (..., D) -> (..., P)."""
+        D = x.shape[-1]
+        cols = [
+            jnp.prod(x[..., list(c)], -1)
+            for d in range(1, self.degree + 1)
+            for c in itertools.combinations_with_replacement(range(D), d)
+        ]
+        return jnp.stack(cols, -1)
+
+    def features(self, x, history):
+        """``x (..., D)`` and ``history (..., M, D)`` (x_{t-1}, ..., x_{t-M}) -> (..., G)."""
+        parts = [self.phi(x), history.reshape(history.shape[:-2] + (-1,))]
+        if self.affine:
+            parts.append(jnp.ones(x.shape[:-1] + (1,)))
+        return jnp.concatenate(parts, -1)
+
+    def num_features(self, obs_dim: int) -> int:
+        return self.features(jnp.zeros((obs_dim,)), jnp.zeros((self.lags, obs_dim))).shape[-1]
+
+    def design(self, obs):
+        """(N, T, G) features for every step; rows t < M are zero."""
+        T, D = obs.shape[1], obs.shape[2]
+        hist = jnp.stack([jnp.roll(obs, m, axis=1) for m in range(1, self.lags + 1)], axis=2) \
+            if self.lags else jnp.zeros(obs.shape[:2] + (0, D))
+        X = self.features(obs, hist)
+        return jnp.where((jnp.arange(T) >= self.lags)[None, :, None], X, 0.0)
+
+    def sample(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
+        return self.prior.sample(_PREFIX, num_states, act_dim, self.num_features(obs_dim))
+
+    def init(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
+        return self.prior.init(_PREFIX, num_states, act_dim, self.num_features(obs_dim))
+
+    def mean(self, params: dict, G):
+        return jnp.einsum("...g,kug->...ku", G, params["ctrl_weights"])
+
+    def covariance(self, params: dict):
+        return self.prior.covariance(params, _PREFIX)
+
+    def log_lik(self, params: dict, G, act):
+        return self.prior.log_lik(params, _PREFIX, G, act)
+
+    def m_step(self, weights, G, act) -> dict:
+        return self.prior.m_step(_PREFIX, weights, G, act)

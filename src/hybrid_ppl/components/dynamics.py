@@ -1,0 +1,84 @@
+"""Auto-regressive linear-Gaussian dynamics with exogenous input and affine term.
+
+For t >= L (L = lags), with z = z_t (the regime active at the *target* step):
+
+    x_t = sum_l A_{z,l} x_{t-l} + B_z u_{t-1} + c_z + noise,  noise ~ N(0, Lambda_z)
+
+stored as one weight matrix ``dyn_weights (K, D, F)`` over the features
+``X_t = [x_{t-1}, ..., x_{t-L}, u_{t-1}, 1]`` (F = L D + U + 1), and ``dyn_cov (K, D, D)``
+(or ``dyn_var (K, D)`` for diagonal noise). In the paper's notation x_{t+1} = A x_t + B u_t + c
+with z_{t+1}: the same thing, indexed by the target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+
+from .regression import GaussianRegression
+
+_PREFIX = "dyn"
+
+
+@dataclass(frozen=True)
+class AutoRegressive:
+    """Args: lags (>= 1); affine (include c); prior (see :class:`GaussianRegression`)."""
+
+    lags: int = 1
+    affine: bool = True
+    prior: GaussianRegression = field(default_factory=GaussianRegression)
+
+    def __post_init__(self):
+        if not (isinstance(self.lags, int) and self.lags >= 1):
+            raise ValueError(f"lags: expected an integer >= 1, got {self.lags!r}")
+
+    def num_features(self, obs_dim: int, act_dim: int) -> int:
+        return self.lags * obs_dim + act_dim + int(self.affine)
+
+    def features(self, history, u):
+        """Regression features from ``history (..., L, D)`` (newest first: x_{t-1}, ..., x_{t-L})
+        and the previous action ``u (..., U)`` -> (..., F)."""
+        parts = [history.reshape(history.shape[:-2] + (-1,)), u]
+        if self.affine:
+            parts.append(jnp.ones(u.shape[:-1] + (1,)))
+        return jnp.concatenate(parts, -1)
+
+    def design(self, obs, act):
+        """Features for every step of padded ``obs (N, T, D)``, ``act (N, T, U)`` -> (N, T, F);
+        rows t < L are zero (those steps belong to the initial state)."""
+        N, T, D = obs.shape
+        L = self.lags
+        hist = jnp.stack([jnp.roll(obs, l, axis=1) for l in range(1, L + 1)], axis=2)
+        X = self.features(hist, jnp.roll(act, 1, axis=1))
+        return jnp.where((jnp.arange(T) >= L)[None, :, None], X, 0.0)
+
+    def sample(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
+        F = self.num_features(obs_dim, act_dim)
+        return self.prior.sample(_PREFIX, num_states, obs_dim, F)
+
+    def init(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
+        return self.prior.init(_PREFIX, num_states, obs_dim, self.num_features(obs_dim, act_dim))
+
+    def mean(self, params: dict, X):
+        """Per-state predicted mean: X (..., F) -> (..., K, D)."""
+        return jnp.einsum("...f,kdf->...kd", X, params["dyn_weights"])
+
+    def covariance(self, params: dict):
+        return self.prior.covariance(params, _PREFIX)
+
+    def log_lik(self, params: dict, X, obs):
+        """(..., K) log N(x_t | W_k X_t, Lambda_k)."""
+        return self.prior.log_lik(params, _PREFIX, X, obs)
+
+    def m_step(self, weights, X, obs) -> dict:
+        return self.prior.m_step(_PREFIX, weights, X, obs)
+
+    def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
+        """Named blocks: ``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)``."""
+        W = params["dyn_weights"]
+        K, D, L = W.shape[0], obs_dim, self.lags
+        A = W[..., : L * D].reshape(K, D, L, D).transpose(0, 2, 1, 3)
+        B = W[..., L * D : L * D + act_dim]
+        c = W[..., -1] if self.affine else jnp.zeros((K, D))
+        return {"A": A, "B": B, "c": c}

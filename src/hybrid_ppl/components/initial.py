@@ -1,0 +1,58 @@
+"""Initial state: ``z_0 ~ Cat(pi)``, and ``x_t | z_t ~ N(mu_z, Omega_z)`` for the first L steps
+(the steps the L-lag dynamics cannot explain).
+
+Sites: ``init_probs (K,)`` ~ Dirichlet(concentration), and ``init_weights (K, D, 1)`` (= mu),
+``init_cov (K, D, D)`` (= Omega) from a normal-inverse-Wishart prior (the regression block on the
+constant feature 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpyro
+import numpyro.distributions as dist
+
+from .regression import GaussianRegression
+
+_PREFIX = "init"
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Args: concentration (>= 1, so the MAP exists; 2 = add-one smoothing); gaussian prior."""
+
+    concentration: float = 2.0
+    gaussian: GaussianRegression = field(
+        default_factory=lambda: GaussianRegression(weight_precision=1e-2, noise_scale=1.0)
+    )
+
+    def __post_init__(self):
+        if not self.concentration >= 1.0:
+            raise ValueError(f"concentration: expected >= 1, got {self.concentration}")
+
+    def sample(self, num_states: int, obs_dim: int) -> dict:
+        probs = numpyro.sample("init_probs", dist.Dirichlet(jnp.full(num_states, self.concentration)))
+        return {"init_probs": probs, **self.gaussian.sample(_PREFIX, num_states, obs_dim, 1)}
+
+    def init(self, num_states: int, obs_dim: int) -> dict:
+        return {
+            "init_probs": jnp.full(num_states, 1.0 / num_states),
+            **self.gaussian.init(_PREFIX, num_states, obs_dim, 1),
+        }
+
+    def log_pi0(self, params: dict):
+        """(K,) log p(z_0)."""
+        return jnp.log(params["init_probs"])
+
+    def log_lik(self, params: dict, obs):
+        """(..., K) log N(x | mu_k, Omega_k) for obs (..., D)."""
+        return self.gaussian.log_lik(params, _PREFIX, jnp.ones(obs.shape[:-1] + (1,)), obs)
+
+    def m_step(self, first, weights, obs) -> dict:
+        """MAP from p(z_0 | data) ``first (N, K)`` and responsibilities ``weights (N, T, K)``
+        (zero outside the initial steps) over ``obs (N, T, D)``."""
+        counts = first.sum(0) + self.concentration - 1.0
+        gauss = self.gaussian.m_step(_PREFIX, weights, jnp.ones(obs.shape[:-1] + (1,)), obs)
+        return {"init_probs": counts / counts.sum(), **gauss}

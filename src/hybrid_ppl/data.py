@@ -1,0 +1,100 @@
+"""Sequences at the public boundary: validation, padding and lengths.
+
+Users pass one sequence ``(T, D)``, a batch ``(N, T, D)`` or a list of ``(T_n, D)`` arrays;
+inside the library every batch is padded to ``(N, T_max, D)`` with ``lengths (N,)``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Batch(NamedTuple):
+    """Padded sequences: ``obs (N, T, D)``, ``act (N, T, U)`` (U may be 0), ``lengths (N,)``.
+
+    ``act[:, t]`` is the action applied at step t; it drives the step ``t -> t+1``.
+    """
+
+    obs: jax.Array
+    act: jax.Array
+    lengths: jax.Array
+
+    @property
+    def valid(self) -> jax.Array:
+        """(N, T) True at steps that hold data (not padding)."""
+        return jnp.arange(self.obs.shape[1])[None, :] < self.lengths[:, None]
+
+
+def _as_list(x, name: str, dim: int) -> list[np.ndarray]:
+    if isinstance(x, (list, tuple)):
+        seqs = [np.asarray(s, dtype=np.float64) for s in x]
+    else:
+        arr = np.asarray(x, dtype=np.float64)
+        if arr.ndim == 2:
+            seqs = [arr]
+        elif arr.ndim == 3:
+            seqs = list(arr)
+        else:
+            raise ValueError(
+                f"{name}: expected (T, {dim}), (N, T, {dim}) or a list of (T_n, {dim}) arrays; "
+                f"got an array of shape {arr.shape}"
+            )
+    if not seqs:
+        raise ValueError(f"{name}: got no sequences")
+    for i, s in enumerate(seqs):
+        if s.ndim != 2 or s.shape[1] != dim:
+            raise ValueError(f"{name}[{i}]: expected shape (T, {dim}), got {s.shape}")
+        if not np.all(np.isfinite(s)):
+            raise ValueError(f"{name}[{i}]: contains NaN or Inf")
+    return seqs
+
+
+def as_batch(obs, act=None, *, obs_dim: int, act_dim: int, min_length: int = 1,
+             lengths=None) -> Batch:
+    """Validate user sequences and pad them into a :class:`Batch`.
+
+    Args:
+        obs: (T, D), (N, T, D) or list of (T_n, D).
+        act: same layout with U columns, or None when the model has no inputs (U = 0).
+        min_length: shortest admissible sequence (e.g. lags + 1).
+        lengths: optional (N,) true lengths of an already padded ``(N, T, D)`` batch.
+    """
+    obs_l = _as_list(obs, "obs", obs_dim)
+    if act is None:
+        if act_dim > 0:
+            raise ValueError(f"act: the model has act_dim={act_dim} inputs but act is None")
+        act_l = [np.zeros((len(o), 0)) for o in obs_l]
+    else:
+        if act_dim == 0:
+            raise ValueError("act: given to a model without inputs (act_dim=0)")
+        act_l = _as_list(act, "act", act_dim)
+        if len(act_l) != len(obs_l):
+            raise ValueError(f"act: {len(act_l)} sequences but obs has {len(obs_l)}")
+        for i, (o, a) in enumerate(zip(obs_l, act_l, strict=True)):
+            if len(a) != len(o):
+                raise ValueError(f"act[{i}]: length {len(a)} differs from obs[{i}] ({len(o)})")
+    if lengths is None:
+        lens = np.array([len(o) for o in obs_l])
+    else:
+        lens = np.asarray(lengths)
+        if lens.shape != (len(obs_l),) or not np.issubdtype(lens.dtype, np.integer):
+            raise ValueError(f"lengths: expected ({len(obs_l)},) integers, got {lens.shape}")
+        if np.any(lens > max(len(o) for o in obs_l)):
+            raise ValueError("lengths: a length exceeds the padded sequence length")
+    if np.any(lens < min_length):
+        i = int(np.argmin(lens))
+        raise ValueError(
+            f"obs[{i}]: length {int(lens[i])} is shorter than the model needs ({min_length} "
+            "= lags + 1)"
+        )
+    T = int(max(len(o) for o in obs_l))
+    pad = lambda s: np.pad(s, ((0, T - len(s)), (0, 0)))  # noqa: E731
+    return Batch(
+        obs=jnp.asarray(np.stack([pad(o) for o in obs_l])),
+        act=jnp.asarray(np.stack([pad(a) for a in act_l])),
+        lengths=jnp.asarray(lens, dtype=jnp.int32),
+    )

@@ -1,0 +1,64 @@
+"""Fitters. All of them take a spec and data and return a :class:`FitResult`."""
+
+from __future__ import annotations
+
+import jax
+
+from .. import enable_x64
+from ..model import RARHMM
+from .em import kmeans_init, run_em
+from .map import run_map
+from .result import FitResult
+
+
+def _prepare(spec: RARHMM, obs, act, lengths):
+    enable_x64()
+    batch = spec.batch(obs, act, lengths)
+    spec = spec.standardized(batch)
+    return spec, spec.design(batch)
+
+
+def _init_params(init):
+    return None if init is None else (init.params if isinstance(init, FitResult) else init)
+
+
+def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int = 1,
+           seed: int = 0, tol: float = 1e-7, init=None, lengths=None, chunk: int = 10,
+           progress: bool = True) -> FitResult:
+    """EM to a MAP estimate.
+
+    Args:
+        obs, act: sequences (see :func:`hybrid_ppl.data.as_batch`).
+        num_iters: maximum EM iterations; tol: stop when the relative change of the objective
+            falls below it.
+        restarts: k-means initialisations run in parallel (vmapped); the best is kept.
+        init: a FitResult or params dict to start from instead (its standardisation is kept).
+    """
+    if init is not None and isinstance(init, FitResult):
+        spec = init.spec
+    if not (num_iters >= 1 and restarts >= 1):
+        raise ValueError(f"num_iters/restarts: expected >= 1, got {num_iters}, {restarts}")
+    spec, d = _prepare(spec, obs, act, lengths) if init is None else (
+        spec, spec.design(spec.batch(obs, act, lengths)))
+    r = run_em(spec, d, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol, chunk=chunk,
+               init_params=_init_params(init), progress=progress)
+    return FitResult(spec=spec, params=r.params, history=r.history, method="em",
+                     converged=r.converged, seconds=r.seconds, objectives=r.objectives)
+
+
+def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0, init=None,
+            lengths=None, progress: bool = True) -> FitResult:
+    """MAP by L-BFGS on the NumPyro log density, from k-means (or ``init``)."""
+    if init is not None and isinstance(init, FitResult):
+        spec = init.spec
+        d = spec.design(spec.batch(obs, act, lengths))
+    else:
+        spec, d = _prepare(spec, obs, act, lengths)
+    params = _init_params(init)
+    if params is None:
+        params = jax.jit(lambda k: kmeans_init(spec, d, k))(jax.random.key(seed))
+    params, history, seconds = run_map(spec, d, params, num_steps=num_steps, progress=progress)
+    return FitResult(spec=spec, params=params, history=history, method="map", seconds=seconds)
+
+
+__all__ = ["FitResult", "fit_em", "fit_map", "kmeans_init", "run_em", "run_map"]

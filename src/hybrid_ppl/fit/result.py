@@ -1,0 +1,234 @@
+"""A fitted model: parameters, objective history, inference on new data, forecasts, sampling,
+save/load and export to ArviZ."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import components, inference
+from .. import forecast as _forecast
+from ..model import RARHMM
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Point estimate of an rAR-HMM.
+
+    Attributes:
+        spec: the (standardised) model spec the parameters belong to.
+        params: ``{site name: array}`` -- the NumPyro sites of ``spec.model``.
+        history: objective ``log p(data | theta) + log p(theta)`` per EM iteration (or MAP step).
+        method, converged, seconds, objectives (final objective of each restart).
+    """
+
+    spec: RARHMM
+    params: dict
+    history: np.ndarray
+    method: str = "em"
+    converged: bool = False
+    seconds: float = float("nan")
+    objectives: np.ndarray | None = None
+
+    @property
+    def objective(self) -> float:
+        return float(self.history[-1])
+
+    def _design(self, obs, act, lengths=None):
+        return self.spec.design(self.spec.batch(obs, act, lengths))
+
+    # ---- inference on (new) data -----------------------------------------------------------
+    def log_likelihood(self, obs, act=None, lengths=None):
+        """Per-sequence ``log p(x, u | theta)``: (N,)."""
+        d = self._design(obs, act, lengths)
+        return np.asarray(_log_joint(self.spec, self.params, d))
+
+    def smoother(self, obs, act=None, lengths=None) -> inference.Posterior:
+        """Posterior marginals of the regimes (``smoothed (N,T,K)``, ``pairwise``...)."""
+        d = self._design(obs, act, lengths)
+        return inference.smoother_batch(*self.spec.potentials(self.params, d), d.lengths)
+
+    def filter(self, obs, act=None, lengths=None) -> inference.FilterResult:
+        d = self._design(obs, act, lengths)
+        return inference.filter_batch(*self.spec.potentials(self.params, d), d.lengths)
+
+    def most_likely_states(self, obs, act=None, lengths=None):
+        """Viterbi paths (N, T), -1 at padding."""
+        d = self._design(obs, act, lengths)
+        return np.asarray(inference.viterbi_batch(*self.spec.potentials(self.params, d),
+                                                  d.lengths))
+
+    # ---- forecasting -----------------------------------------------------------------------
+    def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None):
+        """(N, T, H, D) forecasts; ``[n, t, h-1]`` predicts ``x_{t+h}`` from the belief at t
+        (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean"."""
+        if mode not in ("mode", "mean"):
+            raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
+        if not (isinstance(horizon, (int, np.integer)) and horizon >= 1):
+            raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
+        d = self._design(obs, act, lengths)
+        return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode))
+
+    def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None):
+        """Protocol NMSE averaged over sequences: ``{h: value}``."""
+        horizons = [int(h) for h in horizons]
+        b = self.spec.batch(obs, act, lengths)
+        pred = self.forecast(b.obs, b.act if self.spec.act_dim else None, max(horizons), mode,
+                             lengths=np.asarray(b.lengths))
+        per_seq = _forecast.nmse(b.obs, pred, np.asarray(b.lengths), horizons,
+                                 self.spec.dynamics.lags - 1)
+        return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
+
+    # ---- generation ------------------------------------------------------------------------
+    def sample(self, seed: int, num_steps: int, num_sequences: int = 1, act=None):
+        """Draw ``(states (N,T), obs (N,T,D), act (N,T,U))`` from the model. Open loop: ``act``
+        (N,T,U) is required when U > 0. Closed loop: actions are drawn from the controllers
+        (``act`` may give the first M conditioned actions)."""
+        spec = self.spec
+        N, T, U = num_sequences, num_steps, spec.act_dim
+        if act is None:
+            if U and spec.controls is None:
+                raise ValueError("act: an open-loop model with inputs needs the actions to sample")
+            act = np.zeros((N, T, U))
+        act = np.asarray(act, dtype=np.float64)
+        if act.shape != (N, T, U):
+            raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
+        keys = jax.random.split(jax.random.key(seed), N)
+        return tuple(np.asarray(a) for a in _sample(spec, self.params, keys, jnp.asarray(act)))
+
+    # ---- views, persistence, ArviZ ---------------------------------------------------------
+    def dynamics_matrices(self) -> dict:
+        """``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)`` and the noise covariance."""
+        out = self.spec.dynamics.matrices(self.params, self.spec.obs_dim, self.spec.act_dim)
+        return {k: np.asarray(v) for k, v in out.items()} | {
+            "cov": np.asarray(self.spec.dynamics.covariance(self.params))
+        }
+
+    def save(self, path) -> None:
+        """npz with every parameter (bit-exact), the history and the spec as JSON."""
+        arrays = {f"param:{k}": np.asarray(v) for k, v in self.params.items()}
+        meta = {"spec": _to_json(self.spec), "method": self.method, "converged": self.converged,
+                "seconds": self.seconds, "format": "hybrid_ppl.FitResult/1"}
+        np.savez(path, history=self.history, meta=json.dumps(meta),
+                 objectives=np.asarray([] if self.objectives is None else self.objectives),
+                 **arrays)
+
+    @classmethod
+    def load(cls, path) -> FitResult:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+            params = {k[len("param:"):]: jnp.asarray(f[k]) for k in f.files
+                      if k.startswith("param:")}
+            return cls(spec=_from_json(meta["spec"]), params=params, history=f["history"],
+                       method=meta["method"], converged=meta["converged"],
+                       seconds=meta["seconds"], objectives=f["objectives"])
+
+    def to_arviz(self):
+        """The point estimate as an ArviZ ``DataTree`` (chain=1, draw=1) with named dims."""
+        import arviz as az
+
+        post = {k: np.asarray(v)[None, None] for k, v in self.params.items()}
+        dims = {k: _dims(k, np.shape(v)) for k, v in self.params.items()}
+        coords = {"state": np.arange(self.spec.num_states)}
+        return az.from_dict({"posterior": post}, dims=dims, coords=coords,
+                            attrs={"method": self.method, "objective": self.objective})
+
+
+def _dims(site: str, shape) -> list[str]:
+    table = {
+        "init_probs": ["state"],
+        "init_weights": ["state", "obs_dim", "init_feature"],
+        "init_cov": ["state", "obs_dim", "obs_dim_bis"],
+        "init_var": ["state", "obs_dim"],
+        "dyn_weights": ["state", "obs_dim", "dyn_feature"],
+        "dyn_cov": ["state", "obs_dim", "obs_dim_bis"],
+        "dyn_var": ["state", "obs_dim"],
+        "ctrl_weights": ["state", "act_dim", "ctrl_feature"],
+        "ctrl_cov": ["state", "act_dim", "act_dim_bis"],
+        "ctrl_var": ["state", "act_dim"],
+        "trans_probs": ["state", "state_to"],
+        "trans_logits": ["state", "state_to"],
+        "trans_weights": ["state_to", "trans_feature"],
+    }
+    if site in table:
+        return table[site]
+    safe = site.replace("/", "_").replace(".", "_")
+    return [f"{safe}_dim_{i}" for i in range(len(shape))]
+
+
+@partial(jax.jit, static_argnums=0)
+def _log_joint(spec, params, d):
+    return spec.log_joint(params, d)
+
+
+@partial(jax.jit, static_argnums=0)
+def _sample(spec: RARHMM, params, keys, act):
+    """Ancestral sampling, vmapped over sequences; act (N, T, U)."""
+    D, L = spec.obs_dim, spec.dynamics.lags
+    M = spec.controls.lags if spec.controls is not None else 0
+    W = max(L, M, 1)
+    init_cov = spec.initial.gaussian.covariance(params, "init")
+    dyn_cov = spec.dynamics.covariance(params)
+
+    def one(key, act):
+        T = act.shape[0]
+
+        def step(carry, inp):
+            hist, z_prev, u_prev = carry  # hist (W, D) newest first: x_{t-1}, ...
+            t, u_given, k = inp
+            k_z, k_x, k_u = jax.random.split(k, 3)
+            log_T = spec.transitions.log_trans(params, jnp.concatenate([hist[0], u_prev]))
+            log_p = jnp.where(t == 0, spec.initial.log_pi0(params), log_T[z_prev])
+            z = jax.random.categorical(k_z, log_p)
+            mean_dyn = spec.dynamics.mean(params, spec.dynamics.features(hist[:L], u_prev))[z]
+            mean_init = params["init_weights"][z, :, 0]
+            mean = jnp.where(t < L, mean_init, mean_dyn)
+            cov = jnp.where(t < L, init_cov[z], dyn_cov[z])
+            x = jax.random.multivariate_normal(k_x, mean, cov)
+            u = u_given
+            if spec.controls is not None:
+                G = spec.controls.features(x, hist[: spec.controls.lags])
+                mu = spec.controls.mean(params, G)[z]
+                u_draw = jax.random.multivariate_normal(
+                    k_u, mu, spec.controls.covariance(params)[z])
+                u = jnp.where(t >= M, u_draw, u_given)
+            hist = jnp.concatenate([x[None], hist[:-1]])
+            return (hist, z, u), (z, x, u)
+
+        steps = jax.random.split(key, T)
+        carry = (jnp.zeros((W, D)), jnp.zeros((), jnp.int32), jnp.zeros(act.shape[-1]))
+        _, out = jax.lax.scan(step, carry, (jnp.arange(T), act, steps))
+        return out
+
+    return jax.vmap(one)(keys, act)
+
+
+# ---- spec (de)serialisation ------------------------------------------------------------------
+_CLASSES = {c.__name__: c for c in (
+    RARHMM, components.AutoRegressive, components.InitialState, components.GaussianRegression,
+    components.LinearFeedback, components.Stationary, components.Recurrent,
+)}
+
+
+def _to_json(obj):
+    if dataclasses.is_dataclass(obj):
+        return {"__class__": type(obj).__name__,
+                **{f.name: _to_json(getattr(obj, f.name)) for f in dataclasses.fields(obj)}}
+    if isinstance(obj, tuple):
+        return {"__tuple__": [_to_json(v) for v in obj]}
+    return obj
+
+
+def _from_json(obj):
+    if isinstance(obj, dict) and "__class__" in obj:
+        cls = _CLASSES[obj["__class__"]]
+        return cls(**{k: _from_json(v) for k, v in obj.items() if k != "__class__"})
+    if isinstance(obj, dict) and "__tuple__" in obj:
+        return tuple(_from_json(v) for v in obj["__tuple__"])
+    return obj

@@ -1,0 +1,85 @@
+"""h-step forecasts from a filtered belief, and the protocol's NMSE.
+
+From every start t of every sequence: take the filtered belief ``p(z_t | x_{0:t}, u_{0:t-1})``,
+then roll forward H steps feeding the *recorded* future actions ``u_t, ..., u_{t+H-1}``:
+
+* ``mode`` (the paper's metric): the most likely regime at t, then at every step the most likely
+  next regime under the learned transitions, and the mean of its linear dynamics.
+* ``mean``: propagate the regime belief with the transitions and predict the belief-weighted mean.
+
+Everything is vmapped over sequences and start indices and scanned over the horizon.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import inference
+from .model import RARHMM, Design
+
+
+def _rollout(spec: RARHMM, params, hist, log_belief, future_act, mode: str):
+    """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D)."""
+
+    def step(carry, u):
+        hist, z, b = carry
+        log_T = spec.transitions.log_trans(params, jnp.concatenate([hist[0], u]))
+        means = spec.dynamics.mean(params, spec.dynamics.features(hist, u))  # (K, D)
+        if mode == "mode":
+            z = jnp.argmax(log_T[z])
+            x = means[z]
+        else:
+            b = b @ jnp.exp(log_T)
+            x = b @ means
+        return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
+
+    z0 = jnp.argmax(log_belief)
+    _, xs = jax.lax.scan(step, (hist, z0, jnp.exp(log_belief)), future_act)
+    return xs
+
+
+@partial(jax.jit, static_argnames=("spec", "horizon", "mode"))
+def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "mode"):
+    """Forecasts ``(N, T, H, D)``: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t.
+
+    Entries whose start precedes the first conditionable step (t < L-1) or whose target lies
+    past the sequence end are NaN.
+    """
+    N, T, D = d.obs.shape
+    L, H = spec.dynamics.lags, horizon
+    log_pi0, log_trans, log_lik = spec.potentials(params, d)
+    axes = (None, None if log_trans.ndim == 2 else 0, 0, None, 0)
+    log_filt = jax.vmap(inference.filter_kernel, in_axes=axes)(
+        log_pi0, log_trans, log_lik, None, d.lengths
+    ).log_filtered
+    hist = jnp.stack([jnp.roll(d.obs, l, axis=1) for l in range(L)], axis=2)  # (N,T,L,D)
+    idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
+    fut = d.act[:, idx]  # (N, T, H, U)
+    roll = jax.vmap(jax.vmap(lambda h, b, u: _rollout(spec, params, h, b, u, mode)))
+    pred = roll(hist, log_filt, fut)
+    t = jnp.arange(T)[:, None]
+    ok = (t >= L - 1) & (t + 1 + jnp.arange(H)[None, :] <= d.lengths[:, None, None] - 1)
+    return jnp.where(ok[..., None], pred, jnp.nan)
+
+
+def nmse(obs, pred, lengths, horizons, first_start: int):
+    """Protocol NMSE per sequence and horizon: ``(N, len(horizons))``.
+
+    ``sum_d sum_t (y - yhat)^2 / sum_d sum_t (y - mean_t y)^2`` over the forecast targets
+    ``y = x_{t+h}``, ``t = first_start .. len-1-h``.
+    """
+    obs, pred = np.asarray(obs), np.asarray(pred)
+    out = np.full((obs.shape[0], len(horizons)), np.nan)
+    for n in range(obs.shape[0]):
+        T = int(lengths[n])
+        for j, h in enumerate(horizons):
+            starts = np.arange(first_start, T - h)
+            if starts.size == 0:
+                continue
+            y, yhat = obs[n, starts + h], pred[n, starts, h - 1]
+            out[n, j] = np.sum((y - yhat) ** 2) / np.sum((y - y.mean(0)) ** 2)
+    return out

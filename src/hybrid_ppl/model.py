@@ -1,0 +1,220 @@
+"""The rAR-HMM as a declarative spec that produces a plain NumPyro model.
+
+Time-indexing convention (the one place it is defined). A sequence is ``x_0..x_{T-1}`` with
+actions ``u_0..u_{T-1}``; ``u_t`` is applied at step t and drives ``t -> t+1``. With L dynamics
+lags and M control lags:
+
+    z_0 ~ Cat(pi)
+    z_t | z_{t-1}, x_{t-1}, u_{t-1}  ~  Cat(softmax_j logits_{z_{t-1}, j}(x_{t-1}, u_{t-1}))  t >= 1
+    x_t | z_t ~ N(mu_{z_t}, Omega_{z_t})                                            t < L
+    x_t | z_t, x_{t-1..t-L}, u_{t-1} ~ N(W_{z_t} [x_{t-1}, ..., x_{t-L}, u_{t-1}, 1], Lambda_{z_t})
+    u_t | z_t, x_t, x_{t-1..t-M} ~ N(K_{z_t} [phi(x_t), x_{t-1}, ..., x_{t-M}, 1], Sigma_{z_t})
+                                                            t >= M, closed loop only
+
+so the paper's ``x_{t+1} = A_{z_{t+1}} x_t + B_{z_{t+1}} u_t + c`` with ``p(z_{t+1} | z_t, x_t,
+u_t)`` is the same model indexed by the target step. The discrete chain is marginalised by the
+scan forward filter and added with ``numpyro.factor`` (one term per sequence).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+from numpyro.infer.util import log_density
+
+from . import inference
+from .components import AutoRegressive, InitialState, LinearFeedback, Neural, Stationary
+from .components.transitions import Recurrent
+from .data import Batch, as_batch
+
+
+class Design(NamedTuple):
+    """Everything the likelihood needs that does not depend on parameters (computed once).
+
+    ``obs (N,T,D)``, ``act (N,T,U)``, ``lengths (N,)``, ``init_mask``/``dyn_mask``/``ctrl_mask``
+    ``(N,T)``, ``dyn_X (N,T,F)``, ``trans_in (N,T-1,D+U)``, ``ctrl_X (N,T,G)``.
+    """
+
+    obs: jax.Array
+    act: jax.Array
+    lengths: jax.Array
+    init_mask: jax.Array
+    dyn_mask: jax.Array
+    dyn_X: jax.Array
+    trans_in: jax.Array
+    ctrl_mask: jax.Array
+    ctrl_X: jax.Array
+
+
+@dataclass(frozen=True)
+class RARHMM:
+    """Recurrent auto-regressive HMM (open loop, or closed loop when ``controls`` is given).
+
+    Args:
+        num_states: K >= 1.
+        obs_dim: D >= 1.
+        act_dim: U >= 0 (exogenous inputs; endogenous when ``controls`` is set).
+        transitions: :class:`~hybrid_ppl.components.Stationary` (AR-HMM) or
+            :class:`~hybrid_ppl.components.Recurrent` (default: neural, one hidden layer of 24).
+        dynamics: :class:`~hybrid_ppl.components.AutoRegressive`.
+        initial: :class:`~hybrid_ppl.components.InitialState`.
+        controls: ``None`` (open loop) or :class:`~hybrid_ppl.components.LinearFeedback`.
+    """
+
+    num_states: int
+    obs_dim: int
+    act_dim: int = 0
+    transitions: Any = field(default_factory=Neural)
+    dynamics: AutoRegressive = field(default_factory=AutoRegressive)
+    initial: InitialState = field(default_factory=InitialState)
+    controls: LinearFeedback | None = None
+
+    def __post_init__(self):
+        for name, low in (("num_states", 1), ("obs_dim", 1), ("act_dim", 0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= low):
+                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        if self.controls is not None and self.act_dim == 0:
+            raise ValueError("controls: a closed-loop model needs act_dim >= 1")
+
+    # ---- data ----------------------------------------------------------------------------
+    @property
+    def min_length(self) -> int:
+        return max(self.dynamics.lags, self.controls.lags if self.controls else 0) + 1
+
+    def batch(self, obs, act=None, lengths=None) -> Batch:
+        """Validate user data against this spec (see :func:`hybrid_ppl.data.as_batch`)."""
+        return as_batch(obs, act, obs_dim=self.obs_dim, act_dim=self.act_dim,
+                        min_length=self.min_length, lengths=lengths)
+
+    def design(self, batch: Batch) -> Design:
+        obs, act, lengths = batch
+        T = obs.shape[1]
+        valid = jnp.arange(T)[None, :] < lengths[:, None]
+        t = jnp.arange(T)[None, :]
+        L = self.dynamics.lags
+        if self.controls is not None:
+            ctrl_X = self.controls.design(obs)
+            ctrl_mask = valid & (t >= self.controls.lags)
+        else:
+            ctrl_X, ctrl_mask = jnp.zeros(obs.shape[:2] + (0,)), jnp.zeros_like(valid)
+        return Design(
+            obs=obs, act=act, lengths=lengths,
+            init_mask=valid & (t < L), dyn_mask=valid & (t >= L),
+            dyn_X=self.dynamics.design(obs, act),
+            trans_in=jnp.concatenate([obs[:, :-1], act[:, :-1]], -1),
+            ctrl_mask=ctrl_mask, ctrl_X=ctrl_X,
+        )
+
+    def standardized(self, batch: Batch) -> RARHMM:
+        """A copy whose recurrent transitions standardise [x, u] with this data's statistics."""
+        if not isinstance(self.transitions, Recurrent):
+            return self
+        v = np.concatenate([np.asarray(batch.obs), np.asarray(batch.act)], -1)
+        v = v[np.asarray(batch.valid)]
+        loc, scale = v.mean(0), v.std(0)
+        scale = np.where(scale > 1e-12, scale, 1.0)
+        tr = replace(self.transitions, loc=tuple(map(float, loc)), scale=tuple(map(float, scale)))
+        return replace(self, transitions=tr)
+
+    # ---- the model -------------------------------------------------------------------------
+    @property
+    def _in_dim(self) -> int:
+        return self.obs_dim + self.act_dim
+
+    def sample_params(self) -> dict:
+        """All parameter sites with their priors; returns ``{site: value}``."""
+        K, D, U = self.num_states, self.obs_dim, self.act_dim
+        params = {**self.initial.sample(K, D), **self.transitions.sample(K, self._in_dim),
+                  **self.dynamics.sample(K, D, U)}
+        if self.controls is not None:
+            params.update(self.controls.sample(K, D, U))
+        return params
+
+    def potentials(self, params: dict, d: Design):
+        """``log_pi0 (K,)``, ``log_trans (K,K)`` or ``(N,T-1,K,K)``, ``log_lik (N,T,K)``."""
+        ll = jnp.where(d.init_mask[..., None], self.initial.log_lik(params, d.obs), 0.0)
+        ll += jnp.where(d.dyn_mask[..., None], self.dynamics.log_lik(params, d.dyn_X, d.obs), 0.0)
+        if self.controls is not None:
+            ll += jnp.where(
+                d.ctrl_mask[..., None], self.controls.log_lik(params, d.ctrl_X, d.act), 0.0
+            )
+        return self.initial.log_pi0(params), self.transitions.log_trans(params, d.trans_in), ll
+
+    def model(self, obs, act=None, lengths=None):
+        """The NumPyro model. ``obs (N,T,D)``, ``act (N,T,U)`` padded, ``lengths (N,)``."""
+        obs = jnp.asarray(obs)
+        N, T = obs.shape[:2]
+        act = jnp.zeros((N, T, 0)) if act is None else jnp.asarray(act)
+        lengths = jnp.full((N,), T) if lengths is None else jnp.asarray(lengths)
+        params = self.sample_params()
+        log_pi0, log_trans, log_lik = self.potentials(params, self.design(Batch(obs, act, lengths)))
+        with numpyro.plate("sequences", N):
+            numpyro.factor("chain", _log_marginal(log_pi0, log_trans, log_lik, lengths))
+
+    def log_prior(self, params: dict):
+        """log p(theta): the parameter sites of :meth:`model` alone."""
+        return log_density(self.sample_params, (), {}, params)[0]
+
+    def log_joint(self, params: dict, d: Design):
+        """Per-sequence ``log p(x, u | theta)`` (N,) -- the chain factor of :meth:`model`."""
+        return _log_marginal(*self.potentials(params, d), d.lengths)
+
+    # ---- EM pieces -------------------------------------------------------------------------
+    def init_params(self, key) -> dict:
+        """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
+        K, D, U = self.num_states, self.obs_dim, self.act_dim
+        params = {**self.initial.init(K, D), **self.transitions.init(key, K, self._in_dim),
+                  **self.dynamics.init(K, D, U)}
+        if self.controls is not None:
+            params.update(self.controls.init(K, D, U))
+        return params
+
+    def m_step(self, params: dict, opt_state, d: Design, smoothed, pairwise):
+        """Maximise E_q[log p(x, u, z | theta)] + log p(theta) block by block.
+
+        ``smoothed (N,T,K)`` and ``pairwise (N,T-1,K,K)`` are zero at padded steps.
+        """
+        new = dict(params)
+        new.update(self.initial.m_step(smoothed[:, 0], smoothed * d.init_mask[..., None], d.obs))
+        new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs))
+        if self.controls is not None:
+            new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act))
+        trans = {k: v for k, v in params.items() if k.startswith("trans")}
+        trans, opt_state = self.transitions.m_step(trans, opt_state, pairwise, d.trans_in)
+        new.update(trans)
+        return new, opt_state
+
+    # ---- user API --------------------------------------------------------------------------
+    def fit(self, obs, act=None, *, method: str = "em", **kwargs):
+        """Fit to sequences (see :func:`hybrid_ppl.fit.em.fit_em` / :func:`~.fit.map.fit_map`).
+
+        ``method``: "em" (default, closed-form M-steps + gradient steps for the transitions) or
+        "map" (direct optimisation of the NumPyro log density).
+        """
+        from .fit import fit_em, fit_map
+
+        if method == "em":
+            return fit_em(self, obs, act, **kwargs)
+        if method == "map":
+            return fit_map(self, obs, act, **kwargs)
+        raise ValueError(f"method: expected 'em' or 'map', got {method!r}")
+
+
+def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM:  # noqa: N802
+    """Auto-regressive HMM: the rAR-HMM with stationary transitions."""
+    kwargs.setdefault("transitions", Stationary())
+    return RARHMM(num_states, obs_dim, act_dim, **kwargs)
+
+
+def _log_marginal(log_pi0, log_trans, log_lik, lengths):
+    """(N,) log p(sequence) by the scan forward filter (jittable, no value checks)."""
+    axes = (None, None if log_trans.ndim == 2 else 0, 0, None, 0)
+    return jax.vmap(inference.filter_kernel, in_axes=axes)(
+        log_pi0, log_trans, log_lik, None, lengths
+    ).log_marginal
