@@ -65,10 +65,7 @@ class Brute:
 
 
 CASES = [
-    (K, T, seed, stationary)
-    for (K, T) in SHAPES
-    for seed in SEEDS
-    for stationary in (False, True)
+    (K, T, seed, stationary) for (K, T) in SHAPES for seed in SEEDS for stationary in (False, True)
 ]
 
 

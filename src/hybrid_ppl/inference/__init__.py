@@ -21,6 +21,12 @@ from .hmm import (
     viterbi,
     viterbi_batch,
 )
+from .parallel import (
+    parallel_filter_batch,
+    parallel_forward_filter,
+    parallel_smoother,
+    parallel_smoother_batch,
+)
 
 __all__ = [
     "FilterResult",
@@ -31,6 +37,10 @@ __all__ = [
     "filter_start",
     "filter_step",
     "forward_filter",
+    "parallel_filter_batch",
+    "parallel_forward_filter",
+    "parallel_smoother",
+    "parallel_smoother_batch",
     "sample_posterior",
     "smoother",
     "smoother_batch",

@@ -90,16 +90,13 @@ def check_sequence(log_pi0, log_trans, log_lik, mask=None, length=None):
         raise _shape_error("log_pi0", f"(K,) with K={K} (from log_lik)", log_pi0.shape)
     log_trans = as_float("log_trans", log_trans)
     if log_trans.shape not in ((K, K), (T - 1, K, K)):
-        raise _shape_error(
-            "log_trans", f"(K, K) or (T-1, K, K) with K={K}, T={T}", log_trans.shape
-        )
+        raise _shape_error("log_trans", f"(K, K) or (T-1, K, K) with K={K}, T={T}", log_trans.shape)
     mask = _check_mask_shape(mask, (T,), "(T,)", f"T={T}")
     if length is not None:
         length = jnp.asarray(length)
         if length.shape != () or not jnp.issubdtype(length.dtype, jnp.integer):
             raise ValueError(
-                f"length: expected a scalar integer; got shape {length.shape}, "
-                f"dtype {length.dtype}"
+                f"length: expected a scalar integer; got shape {length.shape}, dtype {length.dtype}"
             )
     if is_concrete(log_pi0, log_trans, log_lik, mask, length):
         _check_values(
