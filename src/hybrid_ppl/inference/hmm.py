@@ -93,123 +93,177 @@ def _scaled_likelihoods(ll):
     return jnp.exp(ll - m[:, None]), m
 
 
-def _vecmat(a, A):
-    """``a (K,) @ A (K, K)`` as a fusable broadcast-multiply-sum."""
-    return jnp.sum(a[:, None] * A, axis=0)
-
-
-def _matvec(A, v):
-    """``A (K, K) @ v (K,)`` as a fusable broadcast-multiply-sum."""
-    return jnp.sum(A * v[None, :], axis=1)
-
-
-def _forward(pi0, A, phi, unroll, valid=None):
-    """Scaled forward pass. ``pi0 (K,)``, ``A (K, K)`` or ``(T-1, K, K)``, ``phi (T, K)``,
-    ``valid (T,)`` or None (time-varying ``A`` is replaced by all-ones at padded steps, inside
-    the scan body: cheaper than a separate vectorised select).
-
-    Returns ``alpha (T, K)`` (filtered probabilities) and ``c (T,)`` (step normalisers).
-    """
-
-    def normalise(u):
-        c = jnp.sum(u)
-        return u / jnp.where(c > 0, c, 1.0), c
-
-    a0, c0 = normalise(pi0 * phi[0])
-    if A.ndim == 2:
-
-        def step(a, phi_t):
-            a, c = normalise(_vecmat(a, A) * phi_t)
-            return a, (a, c)
-
-        xs = phi[1:]
-    else:
-
-        def step(a, x):
-            A_t, phi_t, v_t = x
-            if v_t is not None:
-                A_t = jnp.where(v_t, A_t, 1.0)
-            a, c = normalise(_vecmat(a, A_t) * phi_t)
-            return a, (a, c)
-
-        xs = (A, phi[1:], None if valid is None else valid[1:])
-    _, (alpha, c) = lax.scan(step, a0, xs, unroll=unroll)
-    return jnp.concatenate([a0[None], alpha]), jnp.concatenate([c0[None], c])
-
-
-def _backward(A, phi, valid, unroll):
-    """Self-normalised backward pass. ``A (K, K)`` or ``(T-1, K, K)``, ``phi (T, K)``,
-    ``valid (T,)``. Returns ``beta (T, K)``, each row summing to 1, uniform for t >= length-1.
-    """
-    T, K = phi.shape
-    uniform = jnp.full((K,), 1.0 / K, phi.dtype)
-    pad = ~valid[1:]  # (T-1,): beta_t must be uniform iff t >= length-1 iff not valid[t+1]
-
-    def bstep(b_next, A_t, phi_next, pad_t):
-        b = _matvec(A_t, phi_next * b_next)
-        s = jnp.sum(b)
-        b = b / jnp.where(s > 0, s, 1.0)
-        b = jnp.where(pad_t, uniform, b)
-        return b, b
-
-    if A.ndim == 2:
-
-        def step(b_next, x):
-            return bstep(b_next, A, *x)
-
-        xs = (phi[1:], pad)
-    else:
-
-        def step(b_next, x):
-            return bstep(b_next, *x)
-
-        xs = (A, phi[1:], pad)
-    _, beta = lax.scan(step, uniform, xs, reverse=True, unroll=unroll)
-    return jnp.concatenate([beta, uniform[None]])
-
-
 def _normalise(x, axes):
     s = jnp.sum(x, axis=axes, keepdims=True)
     return x / jnp.where(s > 0, s, 1.0)
 
 
+def _at(A, t):
+    """``A[:, t]`` for ``A (N, T-1, K, K)`` (a dynamic slice, no transpose), or stationary ``A``."""
+    return A if A.ndim == 2 else lax.dynamic_index_in_dim(A, t, 1, keepdims=False)
+
+
+def _forward(pi0, A, phi, valid, unroll):
+    """Scaled forward pass over a batch.
+
+    ``pi0 (N, K)``, ``A (K, K)`` or ``(N, T-1, K, K)``, ``phi (N, T, K)``, ``valid (N, T)`` or
+    None. Time-varying ``A`` stays batch-major and is sliced per step (measured faster than
+    transposing it to time-major for ``lax.scan``'s ``xs``); at padded steps it is replaced by an
+    all-ones matrix inside the scan body (so padded entries never reach the live recursion).
+
+    Returns ``alpha (N, T, K)`` (filtered probabilities) and ``c (N, T)`` (step normalisers).
+    """
+
+    def normalise(u):
+        c = jnp.sum(u, axis=-1)
+        return u / jnp.where(c > 0, c, 1.0)[:, None], c
+
+    a0, c0 = normalise(pi0 * phi[:, 0])
+    if phi.shape[1] == 1:
+        return a0[:, None], c0[:, None]
+    tv = A.ndim == 4
+    phi_tm = jnp.swapaxes(phi, 0, 1)[1:]  # (T-1, N, K), small
+    v_tm = None if (valid is None or not tv) else jnp.swapaxes(valid, 0, 1)[1:]
+
+    def step(a, x):
+        t, phi_t, v_t = x
+        A_t = _at(A, t)
+        if v_t is not None:
+            A_t = jnp.where(v_t[:, None, None], A_t, 1.0)
+        pred = jnp.sum(a[:, :, None] * A_t, axis=1)  # (N, K): a @ A_t, fused
+        a, c = normalise(pred * phi_t)
+        return a, (a, c)
+
+    T = phi.shape[1]
+    _, (alpha, c) = lax.scan(step, a0, (jnp.arange(T - 1), phi_tm, v_tm), unroll=unroll)
+    alpha = jnp.concatenate([a0[:, None], jnp.swapaxes(alpha, 0, 1)], axis=1)
+    return alpha, jnp.concatenate([c0[:, None], c.T], axis=1)
+
+
+def _backward(A, phi, valid, unroll):
+    """Self-normalised backward pass over a batch. ``A (K, K)`` or ``(N, T-1, K, K)``,
+    ``phi (N, T, K)``, ``valid (N, T)`` or None. Returns ``beta (N, T, K)``, each vector summing
+    to 1, uniform for ``t >= length - 1``.
+    """
+    N, T, K = phi.shape
+    uniform = jnp.full((N, K), 1.0 / K, phi.dtype)
+    if T == 1:
+        return uniform[:, None]
+    phi_tm = jnp.swapaxes(phi, 0, 1)[1:]  # phi_{t+1} for t = 0..T-2
+    # beta_t must be uniform iff t >= length-1 iff not valid[t+1]
+    pad_tm = None if valid is None else ~jnp.swapaxes(valid, 0, 1)[1:]
+
+    def step(b_next, x):
+        t, phi_next, pad_t = x
+        b = jnp.sum(_at(A, t) * (phi_next * b_next)[:, None, :], axis=-1)  # A_t @ v, fused
+        s = jnp.sum(b, axis=-1, keepdims=True)
+        b = b / jnp.where(s > 0, s, 1.0)
+        if pad_t is not None:
+            b = jnp.where(pad_t[:, None], uniform, b)
+        return b, b
+
+    _, beta = lax.scan(
+        step, uniform, (jnp.arange(T - 1), phi_tm, pad_tm), reverse=True, unroll=unroll
+    )
+    return jnp.concatenate([jnp.swapaxes(beta, 0, 1), uniform[:, None]], axis=1)
+
+
+def _prepare_batch(log_lik, mask, lengths):
+    """``valid (N, T)`` or None, ``ll (N, T, K)`` with 0 at missing / padded steps."""
+    N, T, _ = log_lik.shape
+    valid = None if lengths is None else jnp.arange(T)[None, :] < lengths[:, None]
+    observed = valid if mask is None else (mask if valid is None else valid & mask)
+    ll = log_lik if observed is None else jnp.where(observed[..., None], log_lik, 0.0)
+    return valid, ll
+
+
+def _scaled_batch(ll):
+    """``ll (N, T, K)`` -> ``phi (N, T, K)`` with max 1 per step and shifts ``m (N, T)``."""
+    m = lax.stop_gradient(jnp.max(ll, axis=-1))
+    m = jnp.where(jnp.isfinite(m), m, 0.0)
+    return jnp.exp(ll - m[..., None]), m
+
+
+def _log_marginal(c, m, valid):
+    terms = jnp.log(c) + m
+    return jnp.sum(terms if valid is None else jnp.where(valid, terms, 0.0), axis=-1)
+
+
+def _mask_steps(x, valid, fill):
+    return x if valid is None else jnp.where(valid[..., None], x, fill)
+
+
+def filter_batch_kernel(log_pi0, log_trans, log_lik, lengths=None, mask=None, unroll=UNROLL):
+    """Unchecked batched forward filter (see :func:`filter_batch`; ``log_pi0 (N, K)``)."""
+    valid, ll = _prepare_batch(log_lik, mask, lengths)
+    phi, m = _scaled_batch(ll)
+    alpha, c = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, valid, unroll)
+    return FilterResult(_log_marginal(c, m, valid), _mask_steps(jnp.log(alpha), valid, -jnp.inf))
+
+
+def smoother_batch_kernel(
+    log_pi0, log_trans, log_lik, lengths=None, mask=None, sum_pairwise=False, unroll=UNROLL
+):
+    """Unchecked batched smoother (see :func:`smoother_batch`; ``log_pi0 (N, K)``)."""
+    valid, ll = _prepare_batch(log_lik, mask, lengths)
+    phi, m = _scaled_batch(ll)
+    A = jnp.exp(log_trans)
+    alpha, c = _forward(jnp.exp(log_pi0), A, phi, valid, unroll)
+    beta = _backward(A, phi, valid, unroll)
+    log_marginal = _log_marginal(c, m, valid)
+    log_filtered = _mask_steps(jnp.log(alpha), valid, -jnp.inf)
+    smoothed = _mask_steps(_normalise(alpha * beta, -1), valid, 0.0)
+    v = (phi * beta)[:, 1:]  # (N, T-1, K)
+    a = alpha[:, :-1]  # (N, T-1, K)
+    pair_valid = None if valid is None else valid[:, 1:]  # t -> t+1 is real iff t+1 < length
+    if sum_pairwise and A.ndim == 2:
+        # sum_t a_t[i] A[i,j] v_t[j] / Z_t with Z_t = a_t @ A @ v_t: no (N, T-1, K, K) array.
+        Z = jnp.sum(a * (v @ A.T), axis=-1)
+        w = 1.0 / jnp.where(Z > 0, Z, 1.0)
+        w = w if pair_valid is None else jnp.where(pair_valid, w, 0.0)
+        pairwise = A * jnp.einsum("nti,ntj->nij", a * w[..., None], v)
+    else:
+        At = A if A.ndim == 4 else A[None, None]
+        pw = _normalise(a[..., :, None] * At * v[..., None, :], (-2, -1))
+        if pair_valid is not None:
+            pw = jnp.where(pair_valid[..., None, None], pw, 0.0)
+        pairwise = jnp.sum(pw, axis=1) if sum_pairwise else pw
+    return Posterior(log_marginal, log_filtered, smoothed, pairwise)
+
+
+def _one(batch_kernel, log_pi0, log_trans, log_lik, mask, length, **kw):
+    """Run a batched kernel on one sequence (a batch of one) and drop the batch axis."""
+    lt = log_trans if log_trans.ndim == 2 else log_trans[None]
+    out = batch_kernel(
+        log_pi0[None],
+        lt,
+        log_lik[None],
+        None if length is None else jnp.reshape(length, (1,)),
+        None if mask is None else mask[None],
+        **kw,
+    )
+    return type(out)(*(x[0] for x in out))
+
+
 def filter_kernel(log_pi0, log_trans, log_lik, mask=None, length=None, unroll=UNROLL):
     """Unchecked forward filter for one sequence (see :func:`forward_filter`)."""
-    valid, ll = _prepare(log_lik, mask, length)
-    phi, m = _scaled_likelihoods(ll)
-    v = None if length is None else valid
-    alpha, c = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, unroll, v)
-    log_marginal = jnp.sum(jnp.where(valid, jnp.log(c) + m, 0.0))
-    log_filtered = jnp.where(valid[:, None], jnp.log(alpha), -jnp.inf)
-    return FilterResult(log_marginal, log_filtered)
+    return _one(filter_batch_kernel, log_pi0, log_trans, log_lik, mask, length, unroll=unroll)
 
 
 def smoother_kernel(
     log_pi0, log_trans, log_lik, mask=None, length=None, sum_pairwise=False, unroll=UNROLL
 ):
     """Unchecked forward-backward smoother for one sequence (see :func:`smoother`)."""
-    valid, ll = _prepare(log_lik, mask, length)
-    phi, m = _scaled_likelihoods(ll)
-    A = jnp.exp(log_trans)
-    alpha, c = _forward(jnp.exp(log_pi0), A, phi, unroll, None if length is None else valid)
-    beta = _backward(A, phi, valid, unroll)
-    log_marginal = jnp.sum(jnp.where(valid, jnp.log(c) + m, 0.0))
-    log_filtered = jnp.where(valid[:, None], jnp.log(alpha), -jnp.inf)
-    smoothed = jnp.where(valid[:, None], _normalise(alpha * beta, -1), 0.0)
-    v = (phi * beta)[1:]  # (T-1, K)
-    a = alpha[:-1]  # (T-1, K)
-    pair_valid = valid[1:]  # transition t -> t+1 is real iff t+1 < length
-    if sum_pairwise and A.ndim == 2:
-        # sum_t a_t[i] A[i,j] v_t[j] / Z_t with Z_t = a_t @ A @ v_t: no (T-1, K, K) array.
-        Z = jnp.sum(a * (v @ A.T), axis=-1)
-        w = jnp.where(pair_valid, 1.0 / jnp.where(Z > 0, Z, 1.0), 0.0)
-        pairwise = A * ((a * w[:, None]).T @ v)
-    else:
-        At = A if A.ndim == 3 else A[None]
-        pw = _normalise(a[:, :, None] * At * v[:, None, :], (-2, -1))
-        pw = jnp.where(pair_valid[:, None, None], pw, 0.0)
-        pairwise = jnp.sum(pw, axis=0) if sum_pairwise else pw
-    return Posterior(log_marginal, log_filtered, smoothed, pairwise)
+    return _one(
+        smoother_batch_kernel,
+        log_pi0,
+        log_trans,
+        log_lik,
+        mask,
+        length,
+        sum_pairwise=sum_pairwise,
+        unroll=unroll,
+    )
 
 
 def viterbi_kernel(log_pi0, log_trans, log_lik, mask=None, length=None):
@@ -245,8 +299,8 @@ def sample_kernel(key, log_pi0, log_trans, log_lik, mask=None, length=None, num_
     valid, ll = _prepare(log_lik, mask, length)
     log_trans = _neutral_padding(log_trans, valid)
     phi, _ = _scaled_likelihoods(ll)
-    alpha, _ = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, UNROLL)
-    log_alpha = jnp.log(alpha)
+    alpha, _ = _forward(jnp.exp(log_pi0)[None], jnp.exp(log_trans)[None], phi[None], None, UNROLL)
+    log_alpha = jnp.log(alpha[0])
 
     def one(key):
         keys = jax.random.split(key, T)
@@ -324,9 +378,14 @@ def backward_messages(log_trans, log_lik, mask=None, length=None) -> jax.Array:
 
 @jax.jit
 def _backward_jit(log_trans, log_lik, mask, length):
-    valid, ll = _prepare(log_lik, mask, length)
-    phi, _ = _scaled_likelihoods(ll)
-    return jnp.log(_backward(jnp.exp(log_trans), phi, valid, UNROLL))
+    valid, ll = _prepare_batch(
+        log_lik[None],
+        None if mask is None else mask[None],
+        None if length is None else length[None],
+    )
+    phi, _ = _scaled_batch(ll)
+    lt = log_trans if log_trans.ndim == 2 else log_trans[None]
+    return jnp.log(_backward(jnp.exp(lt), phi, valid, UNROLL)[0])
 
 
 def viterbi(log_pi0, log_trans, log_lik, mask=None, length=None) -> jax.Array:
@@ -411,32 +470,30 @@ def _check_step_shapes(first_arr, log_trans_t, log_lik_t, K, first="log_belief")
 # =========================================================================== batches
 
 
-def _batch_axes(log_pi0, log_trans, mask, lengths):
-    return (
+def _broadcast_pi0(log_pi0, log_lik):
+    return jnp.broadcast_to(log_pi0, log_lik.shape[:1] + log_pi0.shape[-1:])
+
+
+@partial(jax.jit, static_argnames=("sum_pairwise",))
+def _smoother_batch_jit(log_pi0, log_trans, log_lik, lengths, mask, sum_pairwise):
+    lp = _broadcast_pi0(log_pi0, log_lik)
+    return smoother_batch_kernel(lp, log_trans, log_lik, lengths, mask, sum_pairwise)
+
+
+@jax.jit
+def _filter_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
+    return filter_batch_kernel(_broadcast_pi0(log_pi0, log_lik), log_trans, log_lik, lengths, mask)
+
+
+@jax.jit
+def _viterbi_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
+    axes = (
         0 if log_pi0.ndim == 2 else None,
         0 if log_trans.ndim == 4 else None,
         0,
         None if mask is None else 0,
         None if lengths is None else 0,
     )
-
-
-@partial(jax.jit, static_argnames=("sum_pairwise",))
-def _smoother_batch_jit(log_pi0, log_trans, log_lik, lengths, mask, sum_pairwise):
-    axes = _batch_axes(log_pi0, log_trans, mask, lengths)
-    f = partial(smoother_kernel, sum_pairwise=sum_pairwise)
-    return jax.vmap(f, in_axes=axes)(log_pi0, log_trans, log_lik, mask, lengths)
-
-
-@jax.jit
-def _filter_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
-    axes = _batch_axes(log_pi0, log_trans, mask, lengths)
-    return jax.vmap(filter_kernel, in_axes=axes)(log_pi0, log_trans, log_lik, mask, lengths)
-
-
-@jax.jit
-def _viterbi_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
-    axes = _batch_axes(log_pi0, log_trans, mask, lengths)
     return jax.vmap(viterbi_kernel, in_axes=axes)(log_pi0, log_trans, log_lik, mask, lengths)
 
 
