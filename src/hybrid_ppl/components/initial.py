@@ -33,7 +33,8 @@ class InitialState:
             raise ValueError(f"concentration: expected >= 1, got {self.concentration}")
 
     def sample(self, num_states: int, obs_dim: int) -> dict:
-        probs = numpyro.sample("init_probs", dist.Dirichlet(jnp.full(num_states, self.concentration)))
+        alpha = jnp.full(num_states, self.concentration)
+        probs = numpyro.sample("init_probs", dist.Dirichlet(alpha))
         return {"init_probs": probs, **self.gaussian.sample(_PREFIX, num_states, obs_dim, 1)}
 
     def init(self, num_states: int, obs_dim: int) -> dict:

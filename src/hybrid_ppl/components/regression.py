@@ -17,6 +17,7 @@ sufficient statistics is closed form, and it is an exact maximiser of the EM obj
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-_LOG_2PI = jnp.log(2.0 * jnp.pi)
+_LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -95,9 +96,10 @@ class GaussianRegression:
         D = y.shape[-1]
         if self.noise == "full":
             L = jnp.linalg.cholesky(params[f"{prefix}_cov"])  # (K, D, D)
-            prec = jax.scipy.linalg.cho_solve((L, True), jnp.broadcast_to(jnp.eye(D), L.shape))
+            L_inv = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(jnp.eye(D), L.shape),
+                                                      lower=True)
             logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), -1)
-            quad = jnp.einsum("...kd,kde,...ke->...k", resid, prec, resid)
+            quad = jnp.sum(jnp.einsum("kde,...ke->...kd", L_inv, resid) ** 2, -1)
         else:
             var = params[f"{prefix}_var"]
             logdet = jnp.sum(jnp.log(var), -1)

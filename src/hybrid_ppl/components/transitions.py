@@ -1,4 +1,4 @@
-"""Discrete transitions ``p(z_t = j | z_{t-1} = i, x_{t-1}, u_{t-1})`` (row i = from, column j = to).
+"""Discrete transitions ``p(z_t = j | z_{t-1} = i, x_{t-1}, u_{t-1})`` (row i = from, j = to).
 
 * :class:`Stationary` (the AR-HMM; ``stickiness > 0`` gives the sticky HMM) -- closed-form MAP.
 * :class:`Recurrent` -- ``logits_ij = R_ij + g_j(v)`` with ``v`` the standardised ``[x, u]``
@@ -150,7 +150,9 @@ class Recurrent:
     # ---- NumPyro sites ----------------------------------------------------------------------
     def sample(self, num_states: int, in_dim: int) -> dict:
         K = num_states
-        R = numpyro.sample("trans_logits", dist.Normal(0.0, self.logit_scale).expand([K, K]).to_event(2))
+        R = numpyro.sample(
+            "trans_logits", dist.Normal(0.0, self.logit_scale).expand([K, K]).to_event(2)
+        )
         out = {"trans_logits": R}
         if self.kind == "neural":
             net = random_flax_module(
@@ -171,7 +173,8 @@ class Recurrent:
         out = {"trans_logits": jnp.log(0.9 * jnp.eye(K) + 0.1 / K)}
         if self.kind == "neural":
             tree = self._module(K).init(key, jnp.zeros((in_dim,)))["params"]
-            out.update({f"trans_net/{lay}.{p}": v for lay in tree for p, v in tree[lay].items()})
+            out.update({f"trans_net/{lay}.{p}": jnp.asarray(v, float)  # flax inits float32
+                        for lay in tree for p, v in tree[lay].items()})
         else:
             P = self._num_features(in_dim)
             out["trans_weights"] = 0.01 * jax.random.normal(key, (K, P))

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from .. import enable_x64, inference
 from ..model import RARHMM, Design
@@ -118,8 +118,9 @@ def run_em(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int = 1, 
     if init_params is None:
         params = jax.jit(jax.vmap(lambda k: kmeans_init(spec, d, k)))(keys)
     else:
-        params = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (restarts,) + jnp.shape(x)),
-                              init_params)
+        params = jax.tree.map(
+            lambda x: jnp.broadcast_to(jnp.asarray(x), (restarts,) + jnp.shape(x)), init_params
+        )
     opt_state = jax.vmap(lambda p: spec.transitions.init_opt(
         {k: v for k, v in p.items() if k.startswith("trans")}))(params)
     state = EMState(params, opt_state, jnp.full((restarts,), -jnp.inf),

@@ -13,7 +13,7 @@ import optax
 from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 from numpyro.infer.util import log_density
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from ..model import RARHMM, Design
 

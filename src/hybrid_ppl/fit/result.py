@@ -115,9 +115,10 @@ class FitResult:
         arrays = {f"param:{k}": np.asarray(v) for k, v in self.params.items()}
         meta = {"spec": _to_json(self.spec), "method": self.method, "converged": self.converged,
                 "seconds": self.seconds, "format": "hybrid_ppl.FitResult/1"}
-        np.savez(path, history=self.history, meta=json.dumps(meta),
-                 objectives=np.asarray([] if self.objectives is None else self.objectives),
-                 **arrays)
+        with open(path, "wb") as f:  # exactly this path (np.savez would append .npz)
+            np.savez(f, history=self.history, meta=json.dumps(meta),
+                     objectives=np.asarray([] if self.objectives is None else self.objectives),
+                     **arrays)
 
     @classmethod
     def load(cls, path) -> FitResult:
@@ -133,11 +134,18 @@ class FitResult:
         """The point estimate as an ArviZ ``DataTree`` (chain=1, draw=1) with named dims."""
         import arviz as az
 
-        post = {k: np.asarray(v)[None, None] for k, v in self.params.items()}
-        dims = {k: _dims(k, np.shape(v)) for k, v in self.params.items()}
+        post = {_var_name(k): np.asarray(v)[None, None] for k, v in self.params.items()}
+        dims = {_var_name(k): _dims(k, np.shape(v)) for k, v in self.params.items()}
         coords = {"state": np.arange(self.spec.num_states)}
-        return az.from_dict({"posterior": post}, dims=dims, coords=coords,
-                            attrs={"method": self.method, "objective": self.objective})
+        tree = az.from_dict({"posterior": post}, dims=dims, coords=coords)
+        tree.attrs.update(method=self.method, objective=self.objective,
+                          sites=json.dumps({_var_name(k): k for k in self.params}))
+        return tree
+
+
+def _var_name(site: str) -> str:
+    """NumPyro site name -> a DataTree variable name ('/' is reserved there)."""
+    return site.replace("/", "__").replace(".", "_")
 
 
 def _dims(site: str, shape) -> list[str]:
@@ -158,8 +166,7 @@ def _dims(site: str, shape) -> list[str]:
     }
     if site in table:
         return table[site]
-    safe = site.replace("/", "_").replace(".", "_")
-    return [f"{safe}_dim_{i}" for i in range(len(shape))]
+    return [f"{_var_name(site)}_dim_{i}" for i in range(len(shape))]
 
 
 @partial(jax.jit, static_argnums=0)
@@ -185,7 +192,7 @@ def _sample(spec: RARHMM, params, keys, act):
             k_z, k_x, k_u = jax.random.split(k, 3)
             log_T = spec.transitions.log_trans(params, jnp.concatenate([hist[0], u_prev]))
             log_p = jnp.where(t == 0, spec.initial.log_pi0(params), log_T[z_prev])
-            z = jax.random.categorical(k_z, log_p)
+            z = jax.random.categorical(k_z, log_p).astype(jnp.int32)
             mean_dyn = spec.dynamics.mean(params, spec.dynamics.features(hist[:L], u_prev))[z]
             mean_init = params["init_weights"][z, :, 0]
             mean = jnp.where(t < L, mean_init, mean_dyn)

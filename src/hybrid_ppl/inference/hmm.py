@@ -21,13 +21,27 @@ the scans. Forward: ``u_0 = pi0 * phi_0``, ``u_t = (alpha_{t-1} @ A_{t-1}) * phi
 under- nor overflows). Then ``smoothed_t ∝ alpha_t * beta_t`` and
 ``pairwise_t[i, j] ∝ alpha_t[i] A_t[i, j] phi_{t+1}[j] beta_{t+1}[j]``, each normalised, computed
 vectorised after the scans. This equals the log-space recursion exactly (up to rounding): every
-quantity in the scans is a normalised probability vector. Viterbi runs in log space
-(max-plus), and sampling draws backwards from ``alpha_t[i] A_t[i, z_{t+1}]``.
+quantity in the scans is a normalised probability vector (the one limit of probability space: a
+filtered probability below ~1e-308 relative to the step's total becomes exactly 0, i.e. -inf in
+``log_filtered``). Viterbi runs in log space (max-plus), and sampling draws backwards from
+``alpha_t[i] A_t[i, z_{t+1}]``. Gradients of ``log_marginal`` are reverse-mode autodiff through
+the scaled forward scan; ``d log p(y) / d log_lik = smoothed`` and ``d / d log_trans = pairwise``.
 
-Performance notes (measured on the 2-core CPU, see benchmarks/README.md): probability space beats
-``logsumexp`` in the scan; the matrix-vector products are written as broadcast-multiply-sum,
-which XLA fuses; batches are ``vmap`` of the single-sequence kernel, so each scan step works on
-``(N, K)`` arrays.
+Padded steps and missing observations may hold anything in ``log_lik`` / ``log_trans`` (NaN
+included: the outputs are unaffected). With NaN or inf padding, the gradient w.r.t. those padded
+``log_trans`` entries themselves is NaN (it is 0 for finite padding); nothing else is affected.
+If an observed step has every state at ``-inf`` (rejected by the value checks, possible only
+under ``jit``) ``log_marginal`` is ``-inf``.
+
+Performance notes (measured on the 2-core CPU, see benchmarks/README.md): probability space
+with per-step rescaling instead of ``logsumexp`` in the scan; ``exp(log_trans)`` once,
+vectorised, outside the scans; matrix-vector products written as broadcast-multiply-sum (fused
+by XLA; faster than ``dot`` at K <= 10); the batch is native (each scan step works on ``(N, K)``
+arrays) and time-varying transitions stay batch-major, sliced per step with a dynamic slice
+(2x faster at N*T = 1e5 than ``vmap`` over ``lax.scan``, which transposes ``(N, T-1, K, K)``
+and, with ``unroll``, copies it again); pairwise marginals are one vectorised pass after the
+scans; ``unroll`` 1..8 was within noise, 4 is kept. The single-sequence functions run the
+batched kernel on a batch of one.
 """
 
 from __future__ import annotations
@@ -194,7 +208,8 @@ def _mask_steps(x, valid, fill):
 
 
 def filter_batch_kernel(log_pi0, log_trans, log_lik, lengths=None, mask=None, unroll=UNROLL):
-    """Unchecked batched forward filter (see :func:`filter_batch`; ``log_pi0 (N, K)``)."""
+    """Unchecked batched forward filter (see :func:`filter_batch`); jit-friendly fast path."""
+    log_pi0 = _broadcast_pi0(log_pi0, log_lik)
     valid, ll = _prepare_batch(log_lik, mask, lengths)
     phi, m = _scaled_batch(ll)
     alpha, c = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, valid, unroll)
@@ -204,7 +219,8 @@ def filter_batch_kernel(log_pi0, log_trans, log_lik, lengths=None, mask=None, un
 def smoother_batch_kernel(
     log_pi0, log_trans, log_lik, lengths=None, mask=None, sum_pairwise=False, unroll=UNROLL
 ):
-    """Unchecked batched smoother (see :func:`smoother_batch`; ``log_pi0 (N, K)``)."""
+    """Unchecked batched smoother (see :func:`smoother_batch`); the E-step's jit-friendly path."""
+    log_pi0 = _broadcast_pi0(log_pi0, log_lik)
     valid, ll = _prepare_batch(log_lik, mask, lengths)
     phi, m = _scaled_batch(ll)
     A = jnp.exp(log_trans)

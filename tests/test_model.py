@@ -1,0 +1,283 @@
+"""The rAR-HMM model and its fitters: brute force against the NumPyro model, EM against the
+NumPyro log density, monotone EM, parameter recovery, forecasts, persistence, bad input."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpyro.infer.util import log_density
+
+import hybrid_ppl as hp
+from hybrid_ppl.components import GaussianRegression, Linear, LinearFeedback, Neural, Stationary
+from hybrid_ppl.fit import FitResult, run_em
+
+RNG = np.random.default_rng(0)
+
+
+def _toy(N=4, T=40, D=2, U=1, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = np.cumsum(rng.normal(scale=0.1, size=(N, T, D)), 1)
+    act = rng.uniform(-1, 1, size=(N, T, U))
+    return obs, act
+
+
+SPECS = {
+    "neural": hp.RARHMM(3, 2, 1, transitions=Neural((8,))),
+    "linear-diag-lag2": hp.RARHMM(
+        2, 2, 1, transitions=Linear(),
+        dynamics=hp.AutoRegressive(lags=2, prior=GaussianRegression(noise="diag")),
+    ),
+    "arhmm-sticky": hp.ARHMM(3, 2, 1, transitions=hp.components.Sticky(5.0)),
+    "closed-loop": hp.RARHMM(2, 2, 1, transitions=Linear(), controls=LinearFeedback(lags=1)),
+}
+
+
+@pytest.fixture(scope="module")
+def fits():
+    obs, act = _toy()
+    return {name: (spec.fit(obs, act, num_iters=15, restarts=2, progress=False), obs, act)
+            for name, spec in SPECS.items()}
+
+
+@pytest.mark.parametrize("name", list(SPECS))
+def test_em_objective_equals_numpyro_log_density(fits, name):
+    fit, obs, act = fits[name]
+    b = fit.spec.batch(obs, act)
+    ld = float(log_density(fit.spec.model, (b.obs, b.act, b.lengths), {}, fit.params)[0])
+    assert np.isfinite(ld)
+    assert abs(ld - fit.objective) <= 1e-8 * abs(ld)
+
+
+@pytest.mark.parametrize("name", list(SPECS))
+def test_em_history_non_decreasing(fits, name):
+    h = fits[name][0].history
+    assert len(h) >= 5 and np.all(np.isfinite(h))
+    assert np.all(np.diff(h) >= -1e-9 * np.abs(h[1:])), np.diff(h).min()
+    assert h[-1] > h[0]  # EM made progress
+
+
+def _gauss(y, mean, cov):
+    r = y - mean
+    _, logdet = np.linalg.slogdet(cov)
+    return -0.5 * (len(y) * np.log(2 * np.pi) + logdet + r @ np.linalg.solve(cov, r))
+
+
+def _brute_force_log_marginal(fit, obs, act):
+    """log sum_z p(x, u, z | theta) by enumeration, written from the generative equations."""
+    spec, p = fit.spec, {k: np.asarray(v) for k, v in fit.params.items()}
+    K, L = spec.num_states, spec.dynamics.lags
+    M = spec.controls.lags if spec.controls else 0
+    T = obs.shape[0]
+    cov_dyn = np.asarray(spec.dynamics.covariance(fit.params))
+    log_T = np.asarray(spec.transitions.log_trans(
+        fit.params, jnp.concatenate([obs[:-1], act[:-1]], -1)))
+    if log_T.ndim == 2:
+        log_T = np.broadcast_to(log_T, (T - 1, K, K))
+    total = []
+    for z in itertools.product(range(K), repeat=T):
+        lp = np.log(p["init_probs"][z[0]])
+        for t in range(T):
+            if t > 0:
+                lp += log_T[t - 1, z[t - 1], z[t]]
+            if t < L:
+                lp += _gauss(obs[t], p["init_weights"][z[t], :, 0], p["init_cov"][z[t]])
+            else:
+                X = np.concatenate([obs[t - l] for l in range(1, L + 1)] + [act[t - 1], [1.0]])
+                lp += _gauss(obs[t], p["dyn_weights"][z[t]] @ X, cov_dyn[z[t]])
+            if spec.controls is not None and t >= M:
+                G = np.concatenate([obs[t]] + [obs[t - m] for m in range(1, M + 1)] + [[1.0]])
+                lp += _gauss(act[t], p["ctrl_weights"][z[t]] @ G, p["ctrl_cov"][z[t]])
+        total.append(lp)
+    return np.logaddexp.reduce(total)
+
+
+@pytest.mark.parametrize("name", list(SPECS))
+def test_model_marginal_matches_enumeration(fits, name):
+    fit = fits[name][0]
+    obs, act = _toy(N=1, T=6, seed=3)
+    expected = _brute_force_log_marginal(fit, obs[0], act[0])
+    got = fit.log_likelihood(obs, act)[0]
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+
+
+def test_save_load_round_trip_and_arviz(fits, tmp_path):
+    fit = fits["neural"][0]
+    fit.save(tmp_path / "fit.npz")
+    back = FitResult.load(tmp_path / "fit.npz")
+    assert back.spec == fit.spec
+    assert set(back.params) == set(fit.params)
+    for k in fit.params:
+        np.testing.assert_array_equal(np.asarray(back.params[k]), np.asarray(fit.params[k]))
+    np.testing.assert_array_equal(back.history, fit.history)
+    obs, act = fits["neural"][1:]
+    np.testing.assert_array_equal(back.log_likelihood(obs, act), fit.log_likelihood(obs, act))
+
+    tree = fit.to_arviz()
+    post = tree["posterior"]
+    assert post["dyn_weights"].dims == ("chain", "draw", "state", "obs_dim", "dyn_feature")
+    assert post["dyn_weights"].shape == (1, 1, 3, 2, 4)
+    np.testing.assert_array_equal(post["init_probs"].values[0, 0],
+                                  np.asarray(fit.params["init_probs"]))
+
+
+def test_smoother_viterbi_and_sample_shapes(fits):
+    fit, obs, act = fits["neural"]
+    post = fit.smoother(obs, act)
+    np.testing.assert_allclose(np.asarray(post.smoothed).sum(-1), 1.0, atol=1e-12)
+    z = fit.most_likely_states(obs, act)
+    assert z.shape == obs.shape[:2] and z.min() >= 0 and z.max() < 3
+    states, x, u = fit.sample(0, 30, 3, act=act[:3, :30])
+    assert states.shape == (3, 30) and x.shape == (3, 30, 2) and np.all(np.isfinite(x))
+    np.testing.assert_array_equal(u, act[:3, :30])  # open loop: actions are given
+
+
+# ---- parameter recovery ---------------------------------------------------------------------
+def _true_model():
+    """K=3, 2-D state, 1-D input, recurrent (linear) transitions: regime k is likely in sector k
+    of the plane and its dynamics spiral towards a point in sector k+1, so the state cycles
+    through all three regimes."""
+    K, D = 3, 2
+    th = 2 * np.pi * np.arange(K) / K
+    targets = 1.5 * np.stack([np.cos(th), np.sin(th)], 1)
+    W = []
+    for k, a in enumerate([0.1, 0.15, 0.2]):
+        A = 0.9 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        c = (np.eye(D) - A) @ targets[(k + 1) % K]
+        W.append(np.concatenate([A, [[0.1], [0.05]], c[:, None]], 1))
+    params = {
+        "init_probs": jnp.ones(K) / K,
+        "init_weights": jnp.zeros((K, D, 1)),
+        "init_cov": jnp.broadcast_to(jnp.eye(D), (K, D, D)),
+        "dyn_weights": jnp.asarray(np.stack(W)),
+        "dyn_cov": jnp.broadcast_to(1e-3 * jnp.eye(D), (K, D, D)),
+        "trans_logits": jnp.asarray(np.log(0.9 * np.eye(K) + 0.1 / K)),
+        "trans_weights": jnp.asarray(np.concatenate(
+            [4 * np.stack([np.cos(th), np.sin(th)], 1), np.zeros((K, 1))], 1)),
+    }
+    return FitResult(spec=hp.RARHMM(K, D, 1, transitions=Linear()), params=params,
+                     history=np.zeros(1))
+
+
+def test_parameter_recovery():
+    truth = _true_model()
+    rng = np.random.default_rng(1)
+    act = rng.uniform(-1, 1, size=(25, 500, 1))
+    z, obs, _ = truth.sample(1, 500, 25, act=act)
+    assert np.min(np.bincount(z.ravel(), minlength=3)) > 2000  # every regime is visited
+    train, test = slice(0, 20), slice(20, 25)
+    fit = truth.spec.fit(obs[train], act[train], num_iters=150, restarts=3, seed=0,
+                         progress=False)
+    # match the permutation by the dynamics
+    W_true = np.asarray(truth.params["dyn_weights"])
+    W_fit = np.asarray(fit.params["dyn_weights"])
+    perm = min(itertools.permutations(range(3)),
+               key=lambda p: np.abs(W_fit[list(p)] - W_true).sum())
+    np.testing.assert_allclose(W_fit[list(perm)], W_true, atol=0.02)
+    cov = np.asarray(fit.params["dyn_cov"])[list(perm)]
+    np.testing.assert_allclose(cov, np.asarray(truth.params["dyn_cov"]), atol=2e-4)
+    ll_true = truth.log_likelihood(obs[test], act[test]).sum()
+    ll_fit = fit.log_likelihood(obs[test], act[test]).sum()
+    assert abs(ll_fit - ll_true) <= 0.01 * abs(ll_true), (ll_fit, ll_true)
+    # the regimes are recovered too
+    z_hat = fit.most_likely_states(obs[test], act[test])
+    inv = np.argsort(perm)
+    assert np.mean(inv[z_hat] == z[test]) > 0.95
+
+
+# ---- forecasting ------------------------------------------------------------------------------
+def test_forecast_single_regime_is_the_linear_rollout():
+    obs, act = _toy(N=2, T=30, seed=5)
+    spec = hp.ARHMM(1, 2, 1, transitions=Stationary())
+    fit = spec.fit(obs, act, num_iters=3, progress=False)
+    A, B, c = (fit.dynamics_matrices()[k] for k in "ABc")
+    pred = fit.forecast(obs, act, horizon=4)
+    mean = fit.forecast(obs, act, horizon=4, mode="mean")
+    np.testing.assert_allclose(pred, mean, rtol=1e-12, equal_nan=True)
+    n, t = 1, 7
+    x = obs[n, t]
+    for h in range(4):
+        x = A[0, 0] @ x + B[0] @ act[n, t + h] + c[0]
+        np.testing.assert_allclose(pred[n, t, h], x, rtol=1e-10)
+    assert np.isnan(pred[0, -1]).all()  # no target past the end
+    assert np.isfinite(pred[0, -5, :4]).all()
+
+
+def test_nmse_matches_definition(fits):
+    fit, obs, act = fits["neural"]
+    pred = fit.forecast(obs, act, horizon=3)
+    got = fit.nmse(obs, act, horizons=[1, 3])
+    vals = []
+    for n in range(obs.shape[0]):
+        y, yhat = obs[n, 3:], pred[n, :-3, 2]
+        vals.append(((y - yhat) ** 2).sum() / ((y - y.mean(0)) ** 2).sum())
+    np.testing.assert_allclose(got[3], np.mean(vals), rtol=1e-12)
+    assert 0 < got[1] < got[3]
+
+
+# ---- second route: MAP on the NumPyro log density ----------------------------------------------
+def test_map_route_improves_the_same_objective(fits):
+    fit, obs, act = fits["linear-diag-lag2"]
+    m = hp.fit_map(fit.spec, obs, act, num_steps=20, init=fit, progress=False)
+    b = fit.spec.batch(obs, act)
+    ld = float(log_density(fit.spec.model, (b.obs, b.act, b.lengths), {}, m.params)[0])
+    np.testing.assert_allclose(ld, m.history[-1], rtol=1e-10)
+    assert m.history[-1] >= fit.objective - 1e-8 * abs(fit.objective)
+
+
+# ---- bad input ----------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda o, a: (o.at[0, 3, 1].set(np.nan) if False else _nan(o), a), "obs"),
+        (lambda o, a: (o[..., :1], a), "obs"),
+        (lambda o, a: (o, a[..., :0]), "act"),
+        (lambda o, a: (o, None), "act"),
+        (lambda o, a: (o, a[:, :-1]), "act"),
+        (lambda o, a: ([o[0], o[1, :1]], [a[0], a[1, :1]]), "shorter"),
+        (lambda o, a: (o, _inf(a)), "act"),
+    ],
+)
+def test_bad_input_raises_value_error(make, match):
+    obs, act = _toy(N=2, T=10)
+    o, a = make(obs, act)
+    with pytest.raises(ValueError, match=match):
+        hp.RARHMM(2, 2, 1).fit(o, a, num_iters=1, progress=False)
+
+
+def _nan(x):
+    x = x.copy()
+    x[0, 3, 1] = np.nan
+    return x
+
+
+def _inf(x):
+    x = x.copy()
+    x[1, 2, 0] = np.inf
+    return x
+
+
+def test_bad_spec_raises_value_error():
+    with pytest.raises(ValueError, match="num_states"):
+        hp.RARHMM(0, 2, 1)
+    with pytest.raises(ValueError, match="act"):
+        hp.RARHMM(2, 2, 0).fit(*_toy(N=2, T=10), progress=False)
+    with pytest.raises(ValueError, match="lags"):
+        hp.AutoRegressive(lags=0)
+    with pytest.raises(ValueError, match="controls"):
+        hp.RARHMM(2, 2, 0, controls=LinearFeedback())
+    with pytest.raises(ValueError, match="noise"):
+        GaussianRegression(noise="banana")
+    with pytest.raises(ValueError, match="method"):
+        hp.RARHMM(2, 2, 1).fit(*_toy(N=2, T=10), method="gibbs")
+
+
+def test_divergence_is_reported():
+    obs, act = _toy(N=2, T=10)
+    spec = hp.RARHMM(2, 2, 1, transitions=Linear()).standardized(hp.RARHMM(2, 2, 1).batch(obs, act))
+    d = spec.design(spec.batch(obs, act))
+    params = spec.init_params(jax.random.key(0))
+    params["dyn_cov"] = params["dyn_cov"] * jnp.nan
+    with pytest.raises(FloatingPointError, match="diverged"):
+        run_em(spec, d, num_iters=2, init_params=params, progress=False)
