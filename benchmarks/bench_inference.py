@@ -1,0 +1,93 @@
+"""Benchmark of the inference core: batched filter and smoother, sequential vs parallel.
+
+Time-varying transitions ``(N, T-1, K, K)``, ragged ``lengths`` (all = T), float64, CPU.
+The public batch functions are wrapped in ``jax.jit`` as the EM iteration does (so the host-side
+value checks are skipped); compile time is measured separately from the steady-state time
+(best of several repetitions). Run: ``python benchmarks/bench_inference.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+
+import hybrid_ppl
+from hybrid_ppl import inference as inf
+
+SIZES = [(10, 250), (100, 1000), (1000, 1000)]
+PARALLEL_MAX_BYTES = 1.5e9  # skip parallel runs whose (N, T/2, K, K, K) temporaries exceed this
+
+
+def make_inputs(key, N, T, K):
+    k1, k2, k3 = jax.random.split(key, 3)
+    lp = jax.nn.log_softmax(jax.random.normal(k1, (N, K)))
+    lt = jax.nn.log_softmax(jax.random.normal(k2, (N, T - 1, K, K)), axis=-1)
+    ll = 3.0 * jax.random.normal(k3, (N, T, K))
+    return lp, lt, ll, jnp.full((N,), T, jnp.int32)
+
+
+def timeit(f, args, min_total=0.5, max_reps=200):
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    reps, total = 0, 0.0
+    while reps < max_reps and (total < min_total or reps < 3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        dt = time.perf_counter() - t0
+        best, total, reps = min(best, dt), total + dt, reps + 1
+    return compile_s, best
+
+
+def cpu_model():
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        return next(ln.split(":", 1)[1].strip() for ln in out.splitlines() if "Model name" in ln)
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="only N x T = 10 x 250")
+    args = ap.parse_args()
+    hybrid_ppl.enable_x64()
+    sizes = SIZES[:1] if args.quick else SIZES
+    fns = {
+        ("sequential", "filter"): jax.jit(inf.filter_batch),
+        ("sequential", "smoother"): jax.jit(inf.smoother_batch),
+        ("parallel", "filter"): jax.jit(inf.parallel_filter_batch),
+        ("parallel", "smoother"): jax.jit(inf.parallel_smoother_batch),
+    }
+    print(
+        f"# {cpu_model()}, {jax.device_count()} x {jax.devices()[0].platform}, "
+        f"jax {jax.__version__}, float64"
+    )
+    print(
+        "| method | K | N x T | filter compile s | filter ms | filter ns/step "
+        "| smoother compile s | smoother ms | smoother ns/step |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for method in ("sequential", "parallel"):
+        for K in (5, 10):
+            for N, T in sizes:
+                if method == "parallel" and N * T / 2 * K**3 * 8 > PARALLEL_MAX_BYTES:
+                    print(f"| {method} | {K} | {N} x {T} | skipped (memory) | | | | | |")
+                    continue
+                x = make_inputs(jax.random.key(0), N, T, K)
+                row = [method, str(K), f"{N} x {T}"]
+                for what in ("filter", "smoother"):
+                    c, t = timeit(fns[(method, what)], x)
+                    row += [f"{c:.2f}", f"{t * 1e3:.3f}", f"{t / (N * T) * 1e9:.0f}"]
+                print("| " + " | ".join(row) + " |", flush=True)
+                del x
+
+
+if __name__ == "__main__":
+    main()
