@@ -138,8 +138,10 @@ class RARHMM:
 
     def potentials(self, params: dict, d: Design):
         """``log_pi0 (K,)``, ``log_trans (K,K)`` or ``(N,T-1,K,K)``, ``log_lik (N,T,K)``."""
-        ll = jnp.where(d.init_mask[..., None], self.initial.log_lik(params, d.obs), 0.0)
-        ll += jnp.where(d.dyn_mask[..., None], self.dynamics.log_lik(params, d.dyn_X, d.obs), 0.0)
+        L = self.dynamics.lags
+        ll = jnp.where(d.dyn_mask[..., None], self.dynamics.log_lik(params, d.dyn_X, d.obs), 0.0)
+        ll_init = self.initial.log_lik(params, d.obs[:, :L])  # only the first L steps
+        ll = ll.at[:, :L].add(jnp.where(d.init_mask[:, :L, None], ll_init, 0.0))
         if self.controls is not None:
             ll += jnp.where(
                 d.ctrl_mask[..., None], self.controls.log_lik(params, d.ctrl_X, d.act), 0.0
@@ -181,7 +183,9 @@ class RARHMM:
         ``smoothed (N,T,K)`` and ``pairwise (N,T-1,K,K)`` are zero at padded steps.
         """
         new = dict(params)
-        new.update(self.initial.m_step(smoothed[:, 0], smoothed * d.init_mask[..., None], d.obs))
+        L = self.dynamics.lags
+        w_init = (smoothed * d.init_mask[..., None])[:, :L]
+        new.update(self.initial.m_step(smoothed[:, 0], w_init, d.obs[:, :L]))
         new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs))
         if self.controls is not None:
             new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act))

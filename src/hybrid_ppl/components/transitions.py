@@ -227,15 +227,18 @@ class Recurrent:
             return self.expected_log_trans(p, stats, inputs) + prior
 
         opt = self._optimizer()
-        grad = jax.grad(lambda p: -objective(p))
+        value_and_grad = jax.value_and_grad(lambda p: -objective(p))
 
         def step(carry, _):
             p, s = carry
-            updates, s = opt.update(grad(p), s, p)
-            return (optax.apply_updates(p, updates), s), None
+            value, grad = value_and_grad(p)
+            updates, s = opt.update(grad, s, p)
+            return (optax.apply_updates(p, updates), s), -value
 
-        (new, new_state), _ = jax.lax.scan(step, (params, opt_state), None, length=self.num_steps)
-        better = objective(new) >= objective(params)
+        (new, new_state), values = jax.lax.scan(
+            step, (params, opt_state), None, length=self.num_steps
+        )
+        better = objective(new) >= values[0]  # values[0] is the objective at ``params``
         keep = lambda a, b: jnp.where(better, a, b)  # noqa: E731
         return jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, opt_state)
 
