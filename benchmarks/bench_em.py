@@ -22,6 +22,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--iters", type=int, default=50)
     ap.add_argument("--steps", type=int, default=None, help="Adam steps per transition M-step")
+    ap.add_argument("--lr", type=float, default=None, help="Adam learning rate")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -30,6 +31,7 @@ def main():
     test = hp.envs.random_rollouts("pendulum", seed=args.seed + 1000, num_rollouts=5,
                                    num_steps=250, observation="trig")
     kw = {} if args.steps is None else {"num_steps": args.steps}
+    kw.update({} if args.lr is None else {"learning_rate": args.lr})
     spec = hp.RARHMM(5, 3, 1, transitions=hp.components.Neural((24,), **kw))
     batch = spec.batch(train.obs, train.act)
     spec = spec.standardized(batch)

@@ -52,10 +52,7 @@ def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "
     N, T, D = d.obs.shape
     L, H = spec.dynamics.lags, horizon
     log_pi0, log_trans, log_lik = spec.potentials(params, d)
-    axes = (None, None if log_trans.ndim == 2 else 0, 0, None, 0)
-    log_filt = jax.vmap(inference.filter_kernel, in_axes=axes)(
-        log_pi0, log_trans, log_lik, None, d.lengths
-    ).log_filtered
+    log_filt = inference.filter_batch_kernel(log_pi0, log_trans, log_lik, d.lengths).log_filtered
     hist = jnp.stack([jnp.roll(d.obs, l, axis=1) for l in range(L)], axis=2)  # (N,T,L,D)
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
     fut = d.act[:, idx]  # (N, T, H, U)

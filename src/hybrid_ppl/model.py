@@ -29,7 +29,7 @@ from numpyro.infer.util import log_density
 
 from . import inference
 from .components import AutoRegressive, InitialState, LinearFeedback, Neural, Stationary
-from .components.transitions import Recurrent
+from .components.transitions import Recurrent, TransitionStats
 from .data import Batch, as_batch
 
 
@@ -180,7 +180,8 @@ class RARHMM:
     def m_step(self, params: dict, opt_state, d: Design, smoothed, pairwise):
         """Maximise E_q[log p(x, u, z | theta)] + log p(theta) block by block.
 
-        ``smoothed (N,T,K)`` and ``pairwise (N,T-1,K,K)`` are zero at padded steps.
+        ``smoothed (N,T,K)`` and ``pairwise (N,T-1,K,K)`` (or its sum over t, ``(N,K,K)``) are
+        zero at padded steps.
         """
         new = dict(params)
         L = self.dynamics.lags
@@ -190,7 +191,11 @@ class RARHMM:
         if self.controls is not None:
             new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act))
         trans = {k: v for k, v in params.items() if k.startswith("trans")}
-        trans, opt_state = self.transitions.m_step(trans, opt_state, pairwise, d.trans_in)
+        K = self.num_states
+        pair_valid = (jnp.arange(1, d.obs.shape[1])[None, :] < d.lengths[:, None])[..., None]
+        stats = TransitionStats(total=pairwise.reshape(-1, K, K).sum(0), into=smoothed[:, 1:],
+                                out_of=smoothed[:, :-1] * pair_valid)
+        trans, opt_state = self.transitions.m_step(trans, opt_state, stats, d.trans_in)
         new.update(trans)
         return new, opt_state
 
@@ -218,7 +223,4 @@ def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM: 
 
 def _log_marginal(log_pi0, log_trans, log_lik, lengths):
     """(N,) log p(sequence) by the scan forward filter (jittable, no value checks)."""
-    axes = (None, None if log_trans.ndim == 2 else 0, 0, None, 0)
-    return jax.vmap(inference.filter_kernel, in_axes=axes)(
-        log_pi0, log_trans, log_lik, None, lengths
-    ).log_marginal
+    return inference.filter_batch_kernel(log_pi0, log_trans, log_lik, lengths).log_marginal

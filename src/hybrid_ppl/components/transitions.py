@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -22,6 +23,16 @@ import numpyro.distributions as dist
 import optax
 from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
+
+
+class TransitionStats(NamedTuple):
+    """Sufficient statistics of the transition M-step, from the pairwise marginals xi:
+    ``total (K, K)`` = sum_t xi_t, ``into (N, T-1, K)`` = sum_i xi_t[i, :] (= p(z_{t+1})),
+    ``out_of (N, T-1, K)`` = sum_j xi_t[:, j] (= p(z_t) where a transition follows)."""
+
+    total: jax.Array
+    into: jax.Array
+    out_of: jax.Array
 
 
 # --------------------------------------------------------------------------------------------
@@ -60,10 +71,9 @@ class Stationary:
     def init_opt(self, params):
         return ()
 
-    def m_step(self, params, opt_state, pairwise, inputs):
-        """Closed form from the pairwise marginals ``pairwise (..., K, K)`` (any leading axes)."""
-        K = pairwise.shape[-1]
-        counts = pairwise.reshape(-1, K, K).sum(0) + self._alpha(K) - 1.0
+    def m_step(self, params, opt_state, stats, inputs):
+        """Closed form from the expected transition counts ``stats.total (K, K)``."""
+        counts = stats.total + self._alpha(stats.total.shape[-1]) - 1.0
         return {"trans_probs": counts / counts.sum(-1, keepdims=True)}, opt_state
 
 
@@ -106,8 +116,8 @@ class Recurrent:
     activation: str = "relu"
     logit_scale: float = 10.0
     weight_scale: float = 1.0
-    num_steps: int = 5
-    learning_rate: float = 5e-3
+    num_steps: int = 2
+    learning_rate: float = 1e-2
     loc: tuple[float, ...] | None = None
     scale: tuple[float, ...] | None = None
 
@@ -181,6 +191,10 @@ class Recurrent:
         return out
 
     def _g(self, params, inputs):
+        lead = inputs.shape[:-1]
+        return self._g_flat(params, inputs.reshape(-1, inputs.shape[-1])).reshape(lead + (-1,))
+
+    def _g_flat(self, params, inputs):
         v = self.standardize(inputs)
         if self.kind == "neural":
             tree = {
@@ -203,10 +217,9 @@ class Recurrent:
     def init_opt(self, params):
         return self._optimizer().init(params)
 
-    def expected_log_trans(self, params: dict, stats, inputs):
-        """``sum_t sum_ij pairwise[t,i,j] log_trans[t,i,j]`` from the sufficient statistics
-        ``stats = (total (K,K), into (..., K), out_of (..., K))`` (pairwise summed over t, over
-        the source and over the destination) without forming the (T, K, K) array."""
+    def expected_log_trans(self, params: dict, stats: TransitionStats, inputs):
+        """``sum_t sum_ij pairwise[t,i,j] log_trans[t,i,j]`` from :class:`TransitionStats`,
+        without forming the (T, K, K) array of log transition matrices."""
         total, into, out_of = stats
         R = params["trans_logits"]
         g = self._g(params, inputs)  # (..., K)
@@ -215,12 +228,10 @@ class Recurrent:
         lse = (g_max + r_max + jnp.log(jnp.exp(g - g_max) @ jnp.exp(R - r_max[:, None]).T))
         return jnp.sum(R * total) + jnp.sum(g * into) - jnp.sum(out_of * lse)
 
-    def m_step(self, params, opt_state, pairwise, inputs):
+    def m_step(self, params, opt_state, stats: TransitionStats, inputs):
         """``num_steps`` Adam steps on sum_t sum_ij pairwise * log_trans + log prior; the result
         is kept only if it does not lower that objective."""
-        K, P = pairwise.shape[-1], inputs.shape[-1]
-        stats = (pairwise.sum(tuple(range(pairwise.ndim - 2))), pairwise.sum(-2),
-                 pairwise.sum(-1))
+        K, P = stats.total.shape[-1], inputs.shape[-1]
 
         def objective(p):
             prior = log_density(lambda: self.sample(K, P), (), {}, p)[0]

@@ -32,8 +32,8 @@ class EMState(NamedTuple):
 def e_step(spec: RARHMM, params: dict, d: Design):
     """Posterior over the discrete chain and the EM objective log p(data | theta) + log p(theta)."""
     log_pi0, log_trans, log_lik = spec.potentials(params, d)
-    post = inference.smoother_batch(
-        log_pi0, log_trans, log_lik, d.lengths, sum_pairwise=spec.transitions.stationary
+    post = inference.smoother_batch_kernel(
+        log_pi0, log_trans, log_lik, d.lengths, sum_pairwise=True
     )
     return post, jnp.sum(post.log_marginal) + spec.log_prior(params)
 
