@@ -40,7 +40,7 @@ def main():
     params = jax.jit(lambda k: kmeans_init(spec, d, k))(jax.random.key(args.seed))
     trans = {k: v for k, v in params.items() if k.startswith("trans")}
     state = EMState(params, spec.transitions.init_opt(trans), np.array(-np.inf),
-                    np.array(False), np.array(False))
+                    np.array(False), np.array(False), np.array(10**9))
     step = jax.jit(lambda s: em_step(spec, d, 0.0, s))
     t0 = time.perf_counter()
     compiled = step.lower(state).compile()
@@ -67,6 +67,29 @@ def main():
     print(f"| train log-lik per step after {args.iters} iters | {ll_train:.3f} |")
     print(f"| held-out log-lik per step (5 x 250) | {ll:.3f} |")
     print(f"| objective non-decreasing | {bool(np.all(np.diff(hist) >= -1e-8 * abs(hist[-1])))} |")
+
+    # held-out log likelihood: 6 fresh test sets x 3 initialisation seeds, restarts 1 and 4
+    tests = [test] + [hp.envs.random_rollouts("pendulum", seed=args.seed + 2000 + s,
+                                              num_rollouts=5, num_steps=250, observation="trig")
+                      for s in range(5)]
+    for restarts in (1, 4):
+        rows = []
+        for seed in range(3):
+            f = spec.fit(train.obs, train.act, num_iters=args.iters, restarts=restarts, tol=0.0,
+                         seed=seed, progress=False)
+            rows.append([f.log_likelihood(t.obs, t.act).sum() / (5 * T) for t in tests])
+        rows = np.array(rows)
+        print(f"| held-out log-lik/step, restarts={restarts}: mean over 6 test sets x 3 seeds | "
+              f"{rows.mean():.3f} (per test set: {', '.join(f'{v:.2f}' for v in rows.mean(0))};"
+              f" per seed: {', '.join(f'{v:.2f}' for v in rows.mean(1))}) |")
+
+    # the public API end to end (compiled programs are cached: time the second call)
+    for restarts in (1, 4):
+        for _ in range(2):
+            f = spec.fit(train.obs, train.act, num_iters=args.iters, restarts=restarts, tol=0.0,
+                         seed=args.seed, progress=False)
+        print(f"| spec.fit, {args.iters} iters, restarts={restarts} (vmapped), cached compile | "
+              f"{f.seconds:.3f} s = {1e3 * f.seconds / args.iters:.2f} ms/iter |")
 
 
 if __name__ == "__main__":

@@ -281,3 +281,15 @@ def test_divergence_is_reported():
     params["dyn_cov"] = params["dyn_cov"] * jnp.nan
     with pytest.raises(FloatingPointError, match="diverged"):
         run_em(spec, d, num_iters=2, init_params=params, progress=False)
+
+
+def test_iteration_budget_is_exact():
+    """num_iters that is not a multiple of the chunk still runs exactly num_iters iterations."""
+    obs, act = _toy()
+    spec = SPECS["arhmm-sticky"]
+    spec = spec.standardized(spec.batch(obs, act))
+    d = spec.design(spec.batch(obs, act))
+    r = run_em(spec, d, num_iters=7, chunk=5, tol=0.0, progress=False)
+    assert len(r.history) == 8  # 7 E-steps + the objective of the final parameters
+    r2 = run_em(spec, d, num_iters=12, chunk=5, tol=0.0, progress=False)
+    np.testing.assert_allclose(r2.history[:8], r.history, rtol=1e-12)

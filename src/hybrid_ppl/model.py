@@ -112,8 +112,11 @@ class RARHMM:
         )
 
     def standardized(self, batch: Batch) -> RARHMM:
-        """A copy whose recurrent transitions standardise [x, u] with this data's statistics."""
-        if not isinstance(self.transitions, Recurrent):
+        """A copy whose recurrent transitions standardise [x, u] with this data's statistics.
+
+        A spec whose transitions already carry ``loc``/``scale`` is returned unchanged, so one
+        standardisation (e.g. from a whole data pool) can be shared by many fits."""
+        if not isinstance(self.transitions, Recurrent) or self.transitions.loc is not None:
             return self
         v = np.concatenate([np.asarray(batch.obs), np.asarray(batch.act)], -1)
         v = v[np.asarray(batch.valid)]

@@ -8,6 +8,7 @@ not once per iteration, and the loop never re-traces.
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 from typing import NamedTuple
@@ -25,8 +26,9 @@ class EMState(NamedTuple):
     params: dict
     opt_state: object
     objective: jax.Array  # objective of the params before the last M-step
-    done: jax.Array  # converged or diverged
+    done: jax.Array  # converged, diverged or out of iterations
     diverged: jax.Array
+    iters_left: jax.Array
 
 
 def e_step(spec: RARHMM, params: dict, d: Design):
@@ -51,8 +53,9 @@ def em_step(spec: RARHMM, d: Design, tol: float, state: EMState) -> tuple[EMStat
             params=jax.tree.map(keep, params, s.params),
             opt_state=jax.tree.map(keep, opt_state, s.opt_state),
             objective=jnp.where(finite, obj, s.objective),
-            done=converged | ~finite,
+            done=converged | ~finite | (s.iters_left <= 1),
             diverged=~finite,
+            iters_left=s.iters_left - 1,
         )
         return new, obj
 
@@ -100,6 +103,23 @@ def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
     return params
 
 
+# Compiled programs are cached per (hashable) spec, so fits of same-shaped data reuse them.
+@functools.lru_cache(maxsize=64)
+def _chunk_runner(spec: RARHMM, tol: float, chunk: int):
+    step = jax.vmap(lambda s, d: em_step(spec, d, tol, s), in_axes=(0, None))
+    return jax.jit(lambda s, d: jax.lax.scan(lambda c, _: step(c, d), s, None, length=chunk))
+
+
+@functools.lru_cache(maxsize=64)
+def _kmeans(spec: RARHMM):
+    return jax.jit(jax.vmap(lambda k, d: kmeans_init(spec, d, k), in_axes=(0, None)))
+
+
+@functools.lru_cache(maxsize=64)
+def _final_objective(spec: RARHMM):
+    return jax.jit(jax.vmap(lambda p, d: e_step(spec, p, d)[1], in_axes=(0, None)))
+
+
 class EMFit(NamedTuple):
     params: dict  # best restart
     history: np.ndarray  # (iters,) objective of the best restart, one per E-step
@@ -116,7 +136,7 @@ def run_em(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int = 1, 
     enable_x64()
     keys = jax.random.split(jax.random.key(seed), restarts)
     if init_params is None:
-        params = jax.jit(jax.vmap(lambda k: kmeans_init(spec, d, k)))(keys)
+        params = _kmeans(spec)(keys, d)
     else:
         params = jax.tree.map(
             lambda x: jnp.broadcast_to(jnp.asarray(x), (restarts,) + jnp.shape(x)), init_params
@@ -124,16 +144,15 @@ def run_em(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int = 1, 
     opt_state = jax.vmap(lambda p: spec.transitions.init_opt(
         {k: v for k, v in p.items() if k.startswith("trans")}))(params)
     state = EMState(params, opt_state, jnp.full((restarts,), -jnp.inf),
-                    jnp.zeros((restarts,), bool), jnp.zeros((restarts,), bool))
-
-    step = jax.vmap(lambda s: em_step(spec, d, tol, s))
-    run_chunk = jax.jit(lambda s: jax.lax.scan(lambda c, _: step(c), s, None, length=chunk))
+                    jnp.zeros((restarts,), bool), jnp.zeros((restarts,), bool),
+                    jnp.full((restarts,), num_iters))
+    run_chunk = _chunk_runner(spec, float(tol), int(chunk))
     history = []
     t0 = time.perf_counter()
     bar = tqdm(total=num_iters, desc="EM", disable=not progress, leave=False)
     it = 0
     while it < num_iters:
-        state, objs = run_chunk(state)  # objs (chunk, R)
+        state, objs = run_chunk(state, d)  # objs (chunk, R)
         objs = np.asarray(objs)  # the one host sync per chunk
         history.append(objs)
         n = min(chunk, num_iters - it)
@@ -147,7 +166,7 @@ def run_em(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int = 1, 
     history = np.concatenate(history, 0)[:num_iters]  # (iters, R)
 
     # objective of the final parameters (after the last M-step)
-    final = np.asarray(jax.jit(jax.vmap(lambda p: e_step(spec, p, d)[1]))(state.params))
+    final = np.asarray(_final_objective(spec)(state.params, d))
     diverged = np.asarray(state.diverged) | ~np.isfinite(final)
     if np.all(diverged):
         raise FloatingPointError(
