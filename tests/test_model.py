@@ -293,3 +293,38 @@ def test_iteration_budget_is_exact():
     assert len(r.history) == 8  # 7 E-steps + the objective of the final parameters
     r2 = run_em(spec, d, num_iters=12, chunk=5, tol=0.0, progress=False)
     np.testing.assert_allclose(r2.history[:8], r.history, rtol=1e-12)
+
+
+def test_em_warm_start_continues_from_a_fit(fits):
+    fit, obs, act = fits["arhmm-sticky"]
+    more = fit.spec.fit(obs, act, num_iters=5, init=fit, progress=False)
+    np.testing.assert_allclose(more.history[0], fit.objective, rtol=1e-10)
+    assert more.history[-1] >= fit.objective - 1e-9 * abs(fit.objective)
+
+
+def test_closed_loop_controller_recovery():
+    """Actions from a known switching feedback law: the controls enter the forward-backward
+    pass and the gains are recovered (K=2, regime chosen by the sign of x_0)."""
+    K, D, U = 2, 2, 1
+    spec = hp.RARHMM(K, D, U, transitions=Linear(), controls=LinearFeedback())
+    A = np.array([[1.0, 0.05], [-0.05, 0.98]])
+    dyn = np.concatenate([A, [[0.0], [0.05]], [[0.0], [0.0]]], 1)
+    gains = np.array([[[-1.0, -0.5, 0.3]], [[0.5, -1.5, -0.3]]])  # (K, U, [x0, x1, 1])
+    truth = FitResult(spec=spec, params={
+        "init_probs": jnp.ones(K) / K,
+        "init_weights": jnp.zeros((K, D, 1)),
+        "init_cov": jnp.broadcast_to(jnp.eye(D), (K, D, D)),
+        "dyn_weights": jnp.asarray(np.stack([dyn, dyn])),
+        "dyn_cov": jnp.broadcast_to(1e-3 * jnp.eye(D), (K, D, D)),
+        "trans_logits": jnp.zeros((K, K)),
+        "trans_weights": jnp.asarray([[8.0, 0.0, 0.0], [-8.0, 0.0, 0.0]]),
+        "ctrl_weights": jnp.asarray(gains),
+        "ctrl_cov": jnp.broadcast_to(1e-2 * jnp.eye(U), (K, U, U)),
+    }, history=np.zeros(1))
+    z, obs, act = truth.sample(2, 300, 12)
+    assert 0.1 < z.mean() < 0.9  # both regimes are visited
+    fit = spec.fit(obs, act, num_iters=100, restarts=2, progress=False)
+    got = np.asarray(fit.params["ctrl_weights"])
+    perm = min(itertools.permutations(range(K)), key=lambda p: np.abs(got[list(p)] - gains).sum())
+    np.testing.assert_allclose(got[list(perm)], gains, atol=0.05)
+    np.testing.assert_allclose(np.asarray(fit.params["ctrl_cov"])[list(perm)], 1e-2, rtol=0.15)
