@@ -40,7 +40,7 @@ def main():
     params = jax.jit(lambda k: kmeans_init(spec, d, k))(jax.random.key(args.seed))
     trans = {k: v for k, v in params.items() if k.startswith("trans")}
     state = EMState(params, spec.transitions.init_opt(trans), np.array(-np.inf),
-                    np.array(False), np.array(False), np.array(10**9))
+                    np.array(False), np.array(False), np.array(False), np.array(10**9))
     step = jax.jit(lambda s: em_step(spec, d, 0.0, s))
     t0 = time.perf_counter()
     compiled = step.lower(state).compile()

@@ -328,3 +328,23 @@ def test_closed_loop_controller_recovery():
     perm = min(itertools.permutations(range(K)), key=lambda p: np.abs(got[list(p)] - gains).sum())
     np.testing.assert_allclose(got[list(perm)], gains, atol=0.05)
     np.testing.assert_allclose(np.asarray(fit.params["ctrl_cov"])[list(perm)], 1e-2, rtol=0.15)
+
+
+def test_many_datasets_in_one_program_equal_separate_fits():
+    """fit_em_many (datasets x restarts vmapped) == run_em on each dataset from the same init."""
+    spec = SPECS["neural"]
+    sets = [_toy(seed=s) for s in (11, 12)]
+    fits = hp.fit_em_many(spec, sets, num_iters=6, restarts=2, tol=0.0, progress=False)
+    assert len(fits) == 2 and fits[0].spec == fits[1].spec
+    init = fits[0].params
+    d = [fits[0].spec.design(fits[0].spec.batch(o, a)) for o, a in sets]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *d)
+    many = hp.fit.run_em_many(fits[0].spec, stacked, num_iters=6, init_params=init, tol=0.0,
+                              progress=False)
+    for i in range(2):
+        alone = run_em(fits[0].spec, d[i], num_iters=6, init_params=init, tol=0.0,
+                       progress=False)
+        np.testing.assert_allclose(many[i].history, alone.history, rtol=1e-9)
+        assert fits[i].history[-1] > fits[i].history[0]
+    with pytest.raises(ValueError, match="datasets"):
+        hp.fit_em_many(spec, [_toy(T=40), _toy(T=30)], num_iters=1, progress=False)

@@ -22,7 +22,7 @@ from hybrid_ppl.components import (  # noqa: E402
     Recurrent,
     Stationary,
 )
-from hybrid_ppl.fit import FitResult, fit_em, fit_map  # noqa: E402
+from hybrid_ppl.fit import FitResult, fit_em, fit_em_many, fit_map  # noqa: E402
 from hybrid_ppl.model import ARHMM, RARHMM  # noqa: E402
 
 transitions = components.transitions
@@ -33,5 +33,5 @@ __version__ = "0.1.0"
 __all__ = [
     "ARHMM", "AutoRegressive", "FitResult", "GaussianRegression", "InitialState",
     "LinearFeedback", "RARHMM", "Recurrent", "Stationary", "components", "controls", "dynamics",
-    "enable_x64", "envs", "fit_em", "fit_map", "inference", "transitions",
+    "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map", "inference", "transitions",
 ]

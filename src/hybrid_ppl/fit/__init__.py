@@ -6,7 +6,10 @@ import jax
 
 from .. import enable_x64
 from ..model import RARHMM
-from .em import kmeans_init, run_em
+import jax.numpy as jnp
+
+from ..data import Batch
+from .em import kmeans_init, run_em, run_em_many
 from .map import run_map
 from .result import FitResult
 
@@ -46,6 +49,28 @@ def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int =
                      converged=r.converged, seconds=r.seconds, objectives=r.objectives)
 
 
+def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int = 1,
+                seed: int = 0, tol: float = 1e-7, chunk: int = 10,
+                progress: bool = True) -> list[FitResult]:
+    """EM on several same-shaped datasets as one compiled program (datasets x restarts vmapped),
+    e.g. the protocol's 24 splits. ``datasets``: a list of ``(obs, act)`` pairs (``act`` None
+    for a model without inputs). The input standardisation of recurrent transitions is taken from
+    all datasets pooled (or kept, if the spec already has one), so every fit shares one spec."""
+    enable_x64()
+    batches = [spec.batch(o, a) for o, a in datasets]
+    shapes = {(b.obs.shape, b.act.shape) for b in batches}
+    if len(shapes) != 1:
+        raise ValueError(f"datasets: all datasets must have the same shapes, got {sorted(shapes)}")
+    pooled = Batch(*(jnp.concatenate(x, 0) for x in zip(*batches, strict=True)))
+    spec = spec.standardized(pooled)
+    d = jax.tree.map(lambda *x: jnp.stack(x), *[spec.design(b) for b in batches])
+    runs = run_em_many(spec, d, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol,
+                       chunk=chunk, progress=progress)
+    return [FitResult(spec=spec, params=r.params, history=r.history, method="em",
+                      converged=r.converged, seconds=r.seconds, objectives=r.objectives)
+            for r in runs]
+
+
 def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0, init=None,
             lengths=None, progress: bool = True) -> FitResult:
     """MAP by L-BFGS on the NumPyro log density, from k-means (or ``init``)."""
@@ -61,4 +86,5 @@ def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0,
     return FitResult(spec=spec, params=params, history=history, method="map", seconds=seconds)
 
 
-__all__ = ["FitResult", "fit_em", "fit_map", "kmeans_init", "run_em", "run_map"]
+__all__ = ["FitResult", "fit_em", "fit_em_many", "fit_map", "kmeans_init", "run_em",
+           "run_em_many", "run_map"]

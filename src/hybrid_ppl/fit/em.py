@@ -27,6 +27,7 @@ class EMState(NamedTuple):
     opt_state: object
     objective: jax.Array  # objective of the params before the last M-step
     done: jax.Array  # converged, diverged or out of iterations
+    converged: jax.Array
     diverged: jax.Array
     iters_left: jax.Array
 
@@ -54,6 +55,7 @@ def em_step(spec: RARHMM, d: Design, tol: float, state: EMState) -> tuple[EMStat
             opt_state=jax.tree.map(keep, opt_state, s.opt_state),
             objective=jnp.where(finite, obj, s.objective),
             done=converged | ~finite | (s.iters_left <= 1),
+            converged=converged & finite,
             diverged=~finite,
             iters_left=s.iters_left - 1,
         )
@@ -104,87 +106,116 @@ def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
 
 
 # Compiled programs are cached per (hashable) spec, so fits of same-shaped data reuse them.
+# Arrays carry a leading restart axis R, and with ``many`` a dataset axis S before it.
+def _batched(fn, many: bool):
+    inner = jax.vmap(fn, in_axes=(0, None))  # restarts share the data
+    return jax.vmap(inner, in_axes=(0, 0)) if many else inner
+
+
 @functools.lru_cache(maxsize=64)
-def _chunk_runner(spec: RARHMM, tol: float, chunk: int):
-    step = jax.vmap(lambda s, d: em_step(spec, d, tol, s), in_axes=(0, None))
+def _chunk_runner(spec: RARHMM, tol: float, chunk: int, many: bool):
+    step = _batched(lambda s, d: em_step(spec, d, tol, s), many)
     return jax.jit(lambda s, d: jax.lax.scan(lambda c, _: step(c, d), s, None, length=chunk))
 
 
 @functools.lru_cache(maxsize=64)
-def _kmeans(spec: RARHMM):
-    return jax.jit(jax.vmap(lambda k, d: kmeans_init(spec, d, k), in_axes=(0, None)))
+def _kmeans(spec: RARHMM, many: bool):
+    return jax.jit(_batched(lambda k, d: kmeans_init(spec, d, k), many))
 
 
 @functools.lru_cache(maxsize=64)
-def _final_objective(spec: RARHMM):
-    return jax.jit(jax.vmap(lambda p, d: e_step(spec, p, d)[1], in_axes=(0, None)))
+def _final_objective(spec: RARHMM, many: bool):
+    return jax.jit(_batched(lambda p, d: e_step(spec, p, d)[1], many))
 
 
 class EMFit(NamedTuple):
     params: dict  # best restart
-    history: np.ndarray  # (iters,) objective of the best restart, one per E-step
+    history: np.ndarray  # (iters + 1,) objective of the best restart per E-step, then the final
     objectives: np.ndarray  # (restarts,) final objective of each restart
     converged: bool
     diverged: np.ndarray  # (restarts,)
     seconds: float
 
 
-def run_em(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int = 1, seed: int = 0,
-           tol: float = 1e-7, chunk: int = 10, init_params: dict | None = None,
-           progress: bool = True) -> EMFit:
-    """Run EM from ``restarts`` k-means initialisations (or from ``init_params``)."""
+def run_em(spec: RARHMM, d: Design, **kwargs) -> EMFit:
+    """Run EM from ``restarts`` k-means initialisations (or from ``init_params``); keyword
+    arguments as :func:`run_em_many`."""
+    return _run(spec, d, many=False, **kwargs)[0]
+
+
+def run_em_many(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int = 1,
+                seed: int = 0, tol: float = 1e-7, chunk: int = 10,
+                init_params: dict | None = None, progress: bool = True) -> list[EMFit]:
+    """EM on S datasets at once: every array of ``d`` has a leading dataset axis (same shapes,
+    e.g. the protocol's 24 splits); datasets x restarts run as one compiled program."""
+    return _run(spec, d, many=True, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol,
+                chunk=chunk, init_params=init_params, progress=progress)
+
+
+def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10,
+         init_params=None, progress=True) -> list[EMFit]:
     enable_x64()
-    keys = jax.random.split(jax.random.key(seed), restarts)
+    S = d.obs.shape[0] if many else 1
+    lead = (S, restarts) if many else (restarts,)
+    keys = jax.random.split(jax.random.key(seed), lead)
     if init_params is None:
-        params = _kmeans(spec)(keys, d)
+        params = _kmeans(spec, many)(keys, d)
     else:
         params = jax.tree.map(
-            lambda x: jnp.broadcast_to(jnp.asarray(x), (restarts,) + jnp.shape(x)), init_params
+            lambda x: jnp.broadcast_to(jnp.asarray(x), lead + jnp.shape(x)), init_params
         )
-    opt_state = jax.vmap(lambda p: spec.transitions.init_opt(
-        {k: v for k, v in p.items() if k.startswith("trans")}))(params)
-    state = EMState(params, opt_state, jnp.full((restarts,), -jnp.inf),
-                    jnp.zeros((restarts,), bool), jnp.zeros((restarts,), bool),
-                    jnp.full((restarts,), num_iters))
-    run_chunk = _chunk_runner(spec, float(tol), int(chunk))
+    trans = {k: v for k, v in params.items() if k.startswith("trans")}
+    init_opt = spec.transitions.init_opt
+    opt_state = jax.vmap(jax.vmap(init_opt))(trans) if many else jax.vmap(init_opt)(trans)
+    false = jnp.zeros(lead, bool)
+    state = EMState(params, opt_state, jnp.full(lead, -jnp.inf), false, false, false,
+                    jnp.full(lead, num_iters))
+    run_chunk = _chunk_runner(spec, float(tol), int(chunk), many)
     history = []
     t0 = time.perf_counter()
     bar = tqdm(total=num_iters, desc="EM", disable=not progress, leave=False)
     it = 0
     while it < num_iters:
-        state, objs = run_chunk(state, d)  # objs (chunk, R)
-        objs = np.asarray(objs)  # the one host sync per chunk
+        state, objs = run_chunk(state, d)  # objs (chunk, *lead)
+        objs = np.asarray(objs).reshape(chunk, S, restarts)  # the one host sync per chunk
         history.append(objs)
         n = min(chunk, num_iters - it)
         it += n
         bar.update(n)
-        best = np.nanmax(objs[-1]) if np.any(np.isfinite(objs[-1])) else np.nan
-        bar.set_postfix(objective=f"{best:.6g}")
+        last = objs[-1]
+        if np.any(np.isfinite(last)):
+            bar.set_postfix(objective=f"{np.nanmean(np.nanmax(last, -1)):.6g}")
         if bool(np.all(np.asarray(state.done))):
             break
     bar.close()
-    history = np.concatenate(history, 0)[:num_iters]  # (iters, R)
+    history = np.concatenate(history, 0)[:num_iters]  # (iters, S, R)
+    seconds = time.perf_counter() - t0
 
     # objective of the final parameters (after the last M-step)
-    final = np.asarray(_final_objective(spec)(state.params, d))
-    diverged = np.asarray(state.diverged) | ~np.isfinite(final)
-    if np.all(diverged):
+    final = np.asarray(_final_objective(spec, many)(state.params, d)).reshape(S, restarts)
+    diverged = np.asarray(state.diverged).reshape(S, restarts) | ~np.isfinite(final)
+    converged = np.asarray(state.converged).reshape(S, restarts)
+    if np.any(np.all(diverged, -1)):
         raise FloatingPointError(
             "EM diverged in every restart (the objective became NaN/Inf); check the data scale "
             "or strengthen the priors (e.g. noise_scale)."
         )
     if np.any(diverged):
-        warnings.warn(f"EM diverged in {int(diverged.sum())} of {restarts} restarts; they were "
-                      "dropped", RuntimeWarning, stacklevel=2)
-    score = np.where(diverged, -np.inf, final)
-    best = int(np.argmax(score))
-    hist = history[:, best]
-    hist = np.append(hist[np.isfinite(hist)], final[best])
-    return EMFit(
-        params=jax.tree.map(lambda x: x[best], state.params),
-        history=hist,
-        objectives=score,
-        converged=bool(np.asarray(state.done)[best] and not diverged[best]),
-        diverged=diverged,
-        seconds=time.perf_counter() - t0,
-    )
+        warnings.warn(f"EM diverged in {int(diverged.sum())} of {diverged.size} restarts; they "
+                      "were dropped", RuntimeWarning, stacklevel=3)
+    flat = jax.tree.map(lambda x: np.asarray(x).reshape((S, restarts) + x.shape[len(lead):]),
+                        state.params)
+    fits = []
+    for i in range(S):
+        score = np.where(diverged[i], -np.inf, final[i])
+        best = int(np.argmax(score))
+        hist = history[:, i, best]
+        fits.append(EMFit(
+            params={k: jnp.asarray(v[i, best]) for k, v in flat.items()},
+            history=np.append(hist[np.isfinite(hist)], final[i, best]),
+            objectives=score,
+            converged=bool(converged[i, best]),
+            diverged=diverged[i],
+            seconds=seconds,
+        ))
+    return fits
