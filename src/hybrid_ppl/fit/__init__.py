@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import jax
-
-from .. import enable_x64
-from ..model import RARHMM
 import jax.numpy as jnp
 
+from .. import enable_x64
 from ..data import Batch
+from ..model import RARHMM
 from .em import kmeans_init, run_em, run_em_many
 from .map import run_map
 from .result import FitResult
