@@ -30,6 +30,7 @@ SPECS = {
         dynamics=hp.AutoRegressive(lags=2, prior=GaussianRegression(noise="diag")),
     ),
     "arhmm-sticky": hp.ARHMM(3, 2, 1, transitions=hp.components.Sticky(5.0)),
+    "polynomial": hp.RARHMM(2, 2, 1, transitions=hp.components.Polynomial(degree=3)),
     "closed-loop": hp.RARHMM(2, 2, 1, transitions=Linear(), controls=LinearFeedback(lags=1)),
 }
 
@@ -348,3 +349,11 @@ def test_many_datasets_in_one_program_equal_separate_fits():
         assert fits[i].history[-1] > fits[i].history[0]
     with pytest.raises(ValueError, match="datasets"):
         hp.fit_em_many(spec, [_toy(T=40), _toy(T=30)], num_iters=1, progress=False)
+
+
+def test_monomials():
+    from hybrid_ppl.components.features import monomials, num_monomials
+
+    v = jnp.asarray([2.0, 3.0])
+    np.testing.assert_array_equal(monomials(v, 2), [2, 3, 4, 6, 9])
+    assert num_monomials(4, 3) == monomials(jnp.ones(4), 3).shape[-1] == 34

@@ -8,11 +8,11 @@ Its likelihood enters the forward-backward pass, so dynamics and controllers are
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 
+from .features import monomials
 from .regression import GaussianRegression
 
 _PREFIX = "ctrl"
@@ -36,13 +36,7 @@ class LinearFeedback:
 
     def phi(self, x):
         """Polynomial features of the state (..., D) -> (..., P)."""
-        D = x.shape[-1]
-        cols = [
-            jnp.prod(x[..., list(c)], -1)
-            for d in range(1, self.degree + 1)
-            for c in itertools.combinations_with_replacement(range(D), d)
-        ]
-        return jnp.stack(cols, -1)
+        return monomials(x, self.degree)
 
     def features(self, x, history):
         """``x (..., D)`` and ``history (..., M, D)`` (x_{t-1}, ..., x_{t-M}) -> (..., G)."""

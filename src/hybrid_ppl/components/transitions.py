@@ -11,7 +11,6 @@ Every transitions object exposes ``sample`` (NumPyro sites), ``init``, ``log_tra
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -23,6 +22,8 @@ import numpyro.distributions as dist
 import optax
 from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
+
+from .features import monomials, num_monomials
 
 
 class TransitionStats(NamedTuple):
@@ -139,17 +140,8 @@ class Recurrent:
             return v
         return (v - jnp.asarray(self.loc)) / jnp.asarray(self.scale)
 
-    def _poly(self, v):
-        P = v.shape[-1]
-        cols = [
-            jnp.prod(v[..., list(c)], -1)
-            for d in range(1, self.degree + 1)
-            for c in itertools.combinations_with_replacement(range(P), d)
-        ]
-        return jnp.stack(cols, -1)
-
     def _num_features(self, in_dim):
-        return self._poly(jnp.zeros((in_dim,))).shape[-1] if self.kind == "polynomial" else in_dim
+        return num_monomials(in_dim, self.degree) if self.kind == "polynomial" else in_dim
 
     def _module(self, num_states):
         return _MLP(hidden=tuple(self.hidden), out=num_states, activation=self.activation)
@@ -202,7 +194,7 @@ class Recurrent:
                 for lay in self._layers()
             }
             return self._module(params["trans_logits"].shape[0]).apply({"params": tree}, v)
-        feats = self._poly(v) if self.kind == "polynomial" else v
+        feats = monomials(v, self.degree) if self.kind == "polynomial" else v
         return feats @ params["trans_weights"].T
 
     def log_trans(self, params: dict, inputs):

@@ -1,0 +1,23 @@
+"""Feature maps shared by components."""
+
+import itertools
+import math
+
+import jax.numpy as jnp
+
+
+def monomials(v, degree: int):
+    """All monomials of ``v (..., P)`` of total degree 1..degree -> (..., M), in a fixed order
+    (degree 1 is ``v`` itself)."""
+    P = v.shape[-1]
+    cols = [
+        jnp.prod(v[..., list(c)], -1)
+        for d in range(1, degree + 1)
+        for c in itertools.combinations_with_replacement(range(P), d)
+    ]
+    return jnp.stack(cols, -1)
+
+
+def num_monomials(num_inputs: int, degree: int) -> int:
+    """Length of :func:`monomials` for ``num_inputs`` inputs."""
+    return sum(math.comb(num_inputs + d - 1, d) for d in range(1, degree + 1))
