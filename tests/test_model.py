@@ -357,3 +357,20 @@ def test_monomials():
     v = jnp.asarray([2.0, 3.0])
     np.testing.assert_array_equal(monomials(v, 2), [2, 3, 4, 6, 9])
     assert num_monomials(4, 3) == monomials(jnp.ones(4), 3).shape[-1] == 34
+
+
+def test_nuts_on_the_same_model_from_the_em_estimate(fits):
+    """The Bayesian route: NUTS on spec.model, started at the EM fit (neural transitions, whose
+    site names need DataTree-safe renaming), with per-sequence log likelihoods for LOO."""
+    fit, obs, act = fits["neural"]
+    tree = fit.spec.fit(obs, act, method="nuts", init=fit, num_warmup=15, num_samples=10,
+                        progress=False)
+    post = tree["posterior"]
+    assert post["dyn_weights"].dims == ("chain", "draw", "state", "obs_dim", "dyn_feature")
+    assert post["trans_net__out_kernel"].shape[:2] == (1, 10)
+    ll = tree["log_likelihood"]["chain"]
+    assert ll.dims == ("chain", "draw", "sequence") and ll.shape == (1, 10, 4)
+    assert np.all(np.isfinite(ll.values))
+    em_ll = fit.log_likelihood(obs, act).sum()
+    # draws stay near the mode they started from: within a few nats per parameter
+    assert np.all(np.abs(ll.values.sum(-1) - em_ll) < 0.5 * abs(em_ll) + 50)

@@ -206,16 +206,16 @@ class RARHMM:
     def fit(self, obs, act=None, *, method: str = "em", **kwargs):
         """Fit to sequences (see :func:`hybrid_ppl.fit.em.fit_em` / :func:`~.fit.map.fit_map`).
 
-        ``method``: "em" (default, closed-form M-steps + gradient steps for the transitions) or
-        "map" (direct optimisation of the NumPyro log density).
+        ``method``: "em" (default, closed-form M-steps + gradient steps for the transitions),
+        "map" (direct optimisation of the NumPyro log density) or "nuts" (full posterior of the
+        same model, returns an ArviZ DataTree; pass ``init=`` an EM fit).
         """
-        from .fit import fit_em, fit_map
+        from .fit import fit_em, fit_map, fit_nuts
 
-        if method == "em":
-            return fit_em(self, obs, act, **kwargs)
-        if method == "map":
-            return fit_map(self, obs, act, **kwargs)
-        raise ValueError(f"method: expected 'em' or 'map', got {method!r}")
+        fitters = {"em": fit_em, "map": fit_map, "nuts": fit_nuts}
+        if method not in fitters:
+            raise ValueError(f"method: expected one of {sorted(fitters)}, got {method!r}")
+        return fitters[method](self, obs, act, **kwargs)
 
 
 def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM:  # noqa: N802

@@ -10,6 +10,7 @@ from ..data import Batch
 from ..model import RARHMM
 from .em import kmeans_init, run_em, run_em_many
 from .map import run_map
+from .mcmc import fit_nuts
 from .result import FitResult
 
 
@@ -85,5 +86,5 @@ def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0,
     return FitResult(spec=spec, params=params, history=history, method="map", seconds=seconds)
 
 
-__all__ = ["FitResult", "fit_em", "fit_em_many", "fit_map", "kmeans_init", "run_em",
+__all__ = ["FitResult", "fit_em", "fit_em_many", "fit_map", "fit_nuts", "kmeans_init", "run_em",
            "run_em_many", "run_map"]

@@ -132,15 +132,25 @@ class FitResult:
 
     def to_arviz(self):
         """The point estimate as an ArviZ ``DataTree`` (chain=1, draw=1) with named dims."""
-        import arviz as az
-
-        post = {_var_name(k): np.asarray(v)[None, None] for k, v in self.params.items()}
-        dims = {_var_name(k): _dims(k, np.shape(v)) for k, v in self.params.items()}
-        coords = {"state": np.arange(self.spec.num_states)}
-        tree = az.from_dict({"posterior": post}, dims=dims, coords=coords)
-        tree.attrs.update(method=self.method, objective=self.objective,
-                          sites=json.dumps({_var_name(k): k for k in self.params}))
+        draws = {k: np.asarray(v)[None, None] for k, v in self.params.items()}
+        tree = to_datatree(self.spec, draws)
+        tree.attrs.update(method=self.method, objective=self.objective)
         return tree
+
+
+def to_datatree(spec: RARHMM, draws: dict, groups: dict | None = None):
+    """ArviZ ``DataTree`` from ``draws {site: (chain, draw, ...)}`` with named dims; ``groups``
+    adds e.g. ``sample_stats`` or ``log_likelihood`` (``{"chain": (chain, draw, sequence)}``).
+    Site names are made DataTree-safe; ``attrs["sites"]`` maps them back."""
+    import arviz as az
+
+    post = {_var_name(k): np.asarray(v) for k, v in draws.items()}
+    dims = {_var_name(k): _dims(k, np.shape(v)[2:]) for k, v in draws.items()}
+    dims["chain"] = ["sequence"]
+    tree = az.from_dict({"posterior": post, **(groups or {})}, dims=dims,
+                        coords={"state": np.arange(spec.num_states)})
+    tree.attrs["sites"] = json.dumps({_var_name(k): k for k in draws})
+    return tree
 
 
 def _var_name(site: str) -> str:

@@ -1,0 +1,44 @@
+"""Full Bayesian inference on the same NumPyro model: NUTS started from a point estimate.
+
+The discrete chain stays marginalised (the scan filter inside ``spec.model``), so NUTS samples
+only the continuous parameters. Label switching is not resolved here: start from an EM fit and
+keep warm-up short enough that chains stay in one mode, or relabel the draws afterwards.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from numpyro.infer import MCMC, NUTS, init_to_median, init_to_value
+
+from ..model import RARHMM
+from .result import FitResult, to_datatree
+
+
+def fit_nuts(spec: RARHMM, obs, act=None, *, init: FitResult | None = None,
+             num_warmup: int = 500, num_samples: int = 500, num_chains: int = 1, seed: int = 0,
+             lengths=None, progress: bool = True, **nuts_kwargs):
+    """Run NUTS on ``spec.model`` and return the ArviZ ``DataTree``: ``posterior`` (named dims as
+    :meth:`FitResult.to_arviz`), ``sample_stats`` and the per-sequence log likelihood
+    ``log_likelihood/chain (chain, draw, sequence)`` (for LOO / WAIC).
+
+    ``init``: a FitResult whose parameters (and standardised spec) start every chain; without it
+    NUTS starts from the prior median of each site.
+    """
+    if init is not None:
+        spec = init.spec
+    b = spec.batch(obs, act, lengths)
+    strategy = init_to_median if init is None else init_to_value(values=dict(init.params))
+    kernel = NUTS(spec.model, init_strategy=strategy, **nuts_kwargs)
+    mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+                chain_method="vectorized", progress_bar=progress)
+    mcmc.run(jax.random.key(seed), b.obs, b.act, b.lengths)
+    draws = mcmc.get_samples(group_by_chain=True)
+    stats = {k: np.asarray(v) for k, v in mcmc.get_extra_fields(group_by_chain=True).items()}
+    d = spec.design(b)
+    log_lik = jax.jit(jax.vmap(jax.vmap(lambda p: spec.log_joint(p, d))))(draws)
+    return to_datatree(spec, draws, {"sample_stats": stats,
+                                     "log_likelihood": {"chain": np.asarray(log_lik)}})
+
+
+__all__ = ["fit_nuts"]
