@@ -52,16 +52,16 @@ class FitResult:
     def smoother(self, obs, act=None, lengths=None) -> inference.Posterior:
         """Posterior marginals of the regimes (``smoothed (N,T,K)``, ``pairwise``...)."""
         d = self._design(obs, act, lengths)
-        return inference.smoother_batch(*self.spec.potentials(self.params, d), d.lengths)
+        return inference.smoother_batch(*_potentials(self.spec, self.params, d), d.lengths)
 
     def filter(self, obs, act=None, lengths=None) -> inference.FilterResult:
         d = self._design(obs, act, lengths)
-        return inference.filter_batch(*self.spec.potentials(self.params, d), d.lengths)
+        return inference.filter_batch(*_potentials(self.spec, self.params, d), d.lengths)
 
     def most_likely_states(self, obs, act=None, lengths=None):
         """Viterbi paths (N, T), -1 at padding."""
         d = self._design(obs, act, lengths)
-        return np.asarray(inference.viterbi_batch(*self.spec.potentials(self.params, d),
+        return np.asarray(inference.viterbi_batch(*_potentials(self.spec, self.params, d),
                                                   d.lengths))
 
     # ---- forecasting -----------------------------------------------------------------------
@@ -177,6 +177,11 @@ def _dims(site: str, shape) -> list[str]:
     if site in table:
         return table[site]
     return [f"{_var_name(site)}_dim_{i}" for i in range(len(shape))]
+
+
+@partial(jax.jit, static_argnums=0)
+def _potentials(spec, params, d):
+    return spec.potentials(params, d)
 
 
 @partial(jax.jit, static_argnums=0)
