@@ -108,6 +108,9 @@ class Recurrent:
         logit_scale, weight_scale: prior std of R and of the input weights (Normal priors).
         num_steps, learning_rate: Adam steps per M-step (the optimiser state carries over EM
             iterations; a step that would lower the objective is rejected, so EM stays monotone).
+            The default (2) is the fast generalised-EM setting: it reaches the held-out
+            likelihood of 20+ steps, but long-horizon forecasts are ~1.5-2x better with
+            ``num_steps=20`` (see benchmarks/README.md), at ~4x the cost per EM iteration.
         loc, scale: input standardisation (set from the training data by ``fit``).
     """
 
