@@ -23,6 +23,7 @@ def main():
     ap.add_argument("--iters", type=int, default=50)
     ap.add_argument("--steps", type=int, default=None, help="Adam steps per transition M-step")
     ap.add_argument("--lr", type=float, default=None, help="Adam learning rate")
+    ap.add_argument("--batch", type=int, default=None, help="transition mini-batch size")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -32,6 +33,7 @@ def main():
                                    num_steps=250, observation="trig")
     kw = {} if args.steps is None else {"num_steps": args.steps}
     kw.update({} if args.lr is None else {"learning_rate": args.lr})
+    kw.update({} if args.batch is None else {"batch_size": args.batch})
     spec = hp.RARHMM(5, 3, 1, transitions=hp.components.Neural((24,), **kw))
     batch = spec.batch(train.obs, train.act)
     spec = spec.standardized(batch)

@@ -3,7 +3,8 @@
 Time-varying transitions ``(N, T-1, K, K)``, ragged ``lengths`` (all = T), float64, CPU.
 The public batch functions are wrapped in ``jax.jit`` as the EM iteration does (so the host-side
 value checks are skipped); compile time is measured separately from the steady-state time
-(best of several repetitions). Run: ``python benchmarks/bench_inference.py [--quick]``.
+(best of several repetitions). Run:
+``python benchmarks/bench_inference.py [--quick] [--sequential]``.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ def cpu_model():
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="only N x T = 10 x 250")
+    ap.add_argument("--sequential", action="store_true", help="skip the parallel rows")
     args = ap.parse_args()
     hybrid_ppl.enable_x64()
     sizes = SIZES[:1] if args.quick else SIZES
@@ -74,7 +76,7 @@ def main():
         "| smoother compile s | smoother ms | smoother ns/step |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
-    for method in ("sequential", "parallel"):
+    for method in ("sequential",) if args.sequential else ("sequential", "parallel"):
         for K in (5, 10):
             for N, T in sizes:
                 if method == "parallel" and N * T / 2 * K**3 * 8 > PARALLEL_MAX_BYTES:

@@ -106,11 +106,11 @@ class Recurrent:
         degree: polynomial degree (kind="polynomial").
         hidden: hidden layer widths (kind="neural"); activation: a flax.linen activation name.
         logit_scale, weight_scale: prior std of R and of the input weights (Normal priors).
-        num_steps, learning_rate: Adam steps per M-step (the optimiser state carries over EM
-            iterations; a step that would lower the objective is rejected, so EM stays monotone).
-            The default (2) is the fast generalised-EM setting: it reaches the held-out
-            likelihood of 20+ steps, but long-horizon forecasts are ~1.5-2x better with
-            ``num_steps=20`` (see benchmarks/README.md), at ~4x the cost per EM iteration.
+        num_steps, learning_rate, batch_size: Adam steps per M-step on mini-batches of
+            ``batch_size`` transitions (``None``: full batch). The optimiser state carries over
+            EM iterations, and a step that would lower the full objective is rejected, so EM
+            stays monotone. Measured (benchmarks/README.md): 20 mini-batch steps of 256 cost
+            about what 2 full-batch steps do and forecast 1.5-2x better at h = 25.
         loc, scale: input standardisation (set from the training data by ``fit``).
     """
 
@@ -120,8 +120,9 @@ class Recurrent:
     activation: str = "relu"
     logit_scale: float = 10.0
     weight_scale: float = 1.0
-    num_steps: int = 2
+    num_steps: int = 20
     learning_rate: float = 1e-2
+    batch_size: int | None = 256
     loc: tuple[float, ...] | None = None
     scale: tuple[float, ...] | None = None
 
@@ -136,6 +137,8 @@ class Recurrent:
             raise ValueError(f"hidden: expected positive widths, got {self.hidden}")
         if self.num_steps < 1:
             raise ValueError(f"num_steps: expected >= 1, got {self.num_steps}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ValueError(f"batch_size: expected None or >= 1, got {self.batch_size}")
 
     # ---- features -------------------------------------------------------------------------
     def standardize(self, v):
@@ -224,27 +227,40 @@ class Recurrent:
         return jnp.sum(R * total) + jnp.sum(g * into) - jnp.sum(out_of * lse)
 
     def m_step(self, params, opt_state, stats: TransitionStats, inputs):
-        """``num_steps`` Adam steps on sum_t sum_ij pairwise * log_trans + log prior; the result
-        is kept only if it does not lower that objective."""
+        """``num_steps`` Adam steps on sum_t sum_ij pairwise * log_trans + log prior (full batch,
+        or mini-batches of ``batch_size`` transitions cycling through a fixed shuffle, the
+        data term rescaled to the full size); the result is kept only if it does not lower the
+        full objective."""
         K, P = stats.total.shape[-1], inputs.shape[-1]
+        into, out_of = stats.into.reshape(-1, K), stats.out_of.reshape(-1, K)
+        flat_in = inputs.reshape(-1, P)
+        M = flat_in.shape[0]
+        B = M if self.batch_size is None else min(self.batch_size, M)
+        order = jax.random.permutation(jax.random.key(0), M)  # a constant of the program
 
-        def objective(p):
+        def objective(p, idx=None):
             prior = log_density(lambda: self.sample(K, P), (), {}, p)[0]
-            return self.expected_log_trans(p, stats, inputs) + prior
+            if idx is None:
+                return self.expected_log_trans(p, stats, inputs) + prior
+            batch = TransitionStats(stats.total, into[idx], out_of[idx])
+            data = self.expected_log_trans(p, batch, flat_in[idx])
+            linear = jnp.sum(p["trans_logits"] * stats.total)  # exact, cheap: not subsampled
+            return linear + (M / B) * (data - jnp.sum(p["trans_logits"] * stats.total)) + prior
 
         opt = self._optimizer()
-        value_and_grad = jax.value_and_grad(lambda p: -objective(p))
+        grad = jax.grad(lambda p, idx: -objective(p, idx))
 
-        def step(carry, _):
-            p, s = carry
-            value, grad = value_and_grad(p)
-            updates, s = opt.update(grad, s, p)
-            return (optax.apply_updates(p, updates), s), -value
+        def step(carry, s):
+            p, st = carry
+            idx = None if B == M else order[(s * B + jnp.arange(B)) % M]
+            updates, st = opt.update(grad(p, idx), st, p)
+            return (optax.apply_updates(p, updates), st), None
 
-        (new, new_state), values = jax.lax.scan(
-            step, (params, opt_state), None, length=self.num_steps
+        before = objective(params)
+        (new, new_state), _ = jax.lax.scan(
+            step, (params, opt_state), jnp.arange(self.num_steps)
         )
-        better = objective(new) >= values[0]  # values[0] is the objective at ``params``
+        better = objective(new) >= before
         keep = lambda a, b: jnp.where(better, a, b)  # noqa: E731
         return jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, opt_state)
 

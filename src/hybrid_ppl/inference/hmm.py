@@ -207,9 +207,58 @@ def _mask_steps(x, valid, fill):
     return x if valid is None else jnp.where(valid[..., None], x, fill)
 
 
+# Large batches are processed in chunks of sequences (``lax.map``) so that each chunk's
+# ``(n, T-1, K, K)`` working set is about CHUNK_BYTES: small enough to stay in cache between the
+# passes and to come from XLA's reused temporaries instead of freshly mapped (page-faulted) memory.
+# Measured on the 2-core CPU (benchmarks/README.md): 1.7-2x faster at N*T = 1e5-1e6, and chunking
+# a batch that already fits costs ~2x per step (the chunk loop), hence the threshold of 2 chunks.
+CHUNK_BYTES = 4 * 2**20
+
+
+def _chunk_size(N, T, K):
+    """Static number of sequences per chunk, or None to run the batch in one piece."""
+    per_seq = 8 * max(T - 1, 1) * K * K
+    nc = max(1, CHUNK_BYTES // per_seq)
+    if N < 2 * nc:
+        return None
+    # prefer a divisor of N near nc (no remainder piece, whose outputs must be concatenated)
+    for d in range(nc, nc // 2, -1):
+        if N % d == 0:
+            return d
+    return nc
+
+
+def _map_chunks(core, nc, log_pi0, log_trans, log_lik, lengths, mask):
+    """``core`` over chunks of ``nc`` sequences (``lax.map``), plus a remainder piece if any."""
+    N = log_lik.shape[0]
+    shared = log_trans.ndim == 2
+    xs = (log_pi0, None if shared else log_trans, log_lik, lengths, mask)
+
+    def run(lp, lt, ll, ln, mk):
+        return core(lp, log_trans if shared else lt, ll, ln, mk)
+
+    n0 = (N // nc) * nc
+    split = lambda x: None if x is None else x[:n0].reshape((n0 // nc, nc) + x.shape[1:])
+    out = lax.map(lambda a: run(*a), tuple(split(x) for x in xs))
+    parts = [o.reshape((n0,) + o.shape[2:]) for o in out]
+    if n0 < N:
+        rest = run(*(None if x is None else x[n0:] for x in xs))
+        parts = [jnp.concatenate([o, r]) for o, r in zip(parts, rest)]
+    return type(out)(*parts)
+
+
 def filter_batch_kernel(log_pi0, log_trans, log_lik, lengths=None, mask=None, unroll=UNROLL):
     """Unchecked batched forward filter (see :func:`filter_batch`); jit-friendly fast path."""
     log_pi0 = _broadcast_pi0(log_pi0, log_lik)
+    N, T, K = log_lik.shape
+    nc = _chunk_size(N, T, K) if log_trans.ndim == 4 else None
+    core = partial(_filter_core, unroll=unroll)
+    if nc is None:
+        return core(log_pi0, log_trans, log_lik, lengths, mask)
+    return _map_chunks(core, nc, log_pi0, log_trans, log_lik, lengths, mask)
+
+
+def _filter_core(log_pi0, log_trans, log_lik, lengths, mask, unroll):
     valid, ll = _prepare_batch(log_lik, mask, lengths)
     phi, m = _scaled_batch(ll)
     alpha, c = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, valid, unroll)
@@ -221,6 +270,16 @@ def smoother_batch_kernel(
 ):
     """Unchecked batched smoother (see :func:`smoother_batch`); the E-step's jit-friendly path."""
     log_pi0 = _broadcast_pi0(log_pi0, log_lik)
+    N, T, K = log_lik.shape
+    big = log_trans.ndim == 4 or not sum_pairwise  # an (N, T-1, K, K) array is formed
+    nc = _chunk_size(N, T, K) if big else None
+    core = partial(_smoother_core, sum_pairwise=sum_pairwise, unroll=unroll)
+    if nc is None:
+        return core(log_pi0, log_trans, log_lik, lengths, mask)
+    return _map_chunks(core, nc, log_pi0, log_trans, log_lik, lengths, mask)
+
+
+def _smoother_core(log_pi0, log_trans, log_lik, lengths, mask, sum_pairwise, unroll):
     valid, ll = _prepare_batch(log_lik, mask, lengths)
     phi, m = _scaled_batch(ll)
     A = jnp.exp(log_trans)
