@@ -40,8 +40,11 @@ by XLA; faster than ``dot`` at K <= 10); the batch is native (each scan step wor
 arrays) and time-varying transitions stay batch-major, sliced per step with a dynamic slice
 (2x faster at N*T = 1e5 than ``vmap`` over ``lax.scan``, which transposes ``(N, T-1, K, K)``
 and, with ``unroll``, copies it again); pairwise marginals are one vectorised pass after the
-scans; ``unroll`` 1..8 was within noise, 4 is kept. The single-sequence functions run the
-batched kernel on a batch of one.
+scans; ``unroll`` 1..8 was within noise, 4 is kept. Large batches run as a ``lax.map`` over
+chunks of sequences whose ``(n, T-1, K, K)`` working set is ~4 MiB (``CHUNK_BYTES``; static
+choice from the shapes), which keeps the cost per step flat from N*T = 1e5 to 1e6 (1.7-2.5x
+faster there); small batches (the EM's 10 x 250) are one piece, unchanged. The single-sequence
+functions run the batched kernel on a batch of one.
 """
 
 from __future__ import annotations
