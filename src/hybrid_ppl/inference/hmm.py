@@ -241,12 +241,15 @@ def _map_chunks(core, nc, log_pi0, log_trans, log_lik, lengths, mask):
         return core(lp, log_trans if shared else lt, ll, ln, mk)
 
     n0 = (N // nc) * nc
-    split = lambda x: None if x is None else x[:n0].reshape((n0 // nc, nc) + x.shape[1:])
+
+    def split(x):
+        return None if x is None else x[:n0].reshape((n0 // nc, nc) + x.shape[1:])
+
     out = lax.map(lambda a: run(*a), tuple(split(x) for x in xs))
     parts = [o.reshape((n0,) + o.shape[2:]) for o in out]
     if n0 < N:
         rest = run(*(None if x is None else x[n0:] for x in xs))
-        parts = [jnp.concatenate([o, r]) for o, r in zip(parts, rest)]
+        parts = [jnp.concatenate([o, r]) for o, r in zip(parts, rest, strict=True)]
     return type(out)(*parts)
 
 
