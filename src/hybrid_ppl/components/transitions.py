@@ -242,10 +242,10 @@ class Recurrent:
             prior = log_density(lambda: self.sample(K, P), (), {}, p)[0]
             if idx is None:
                 return self.expected_log_trans(p, stats, inputs) + prior
+            linear = jnp.sum(p["trans_logits"] * stats.total)  # exact and cheap: not subsampled
             batch = TransitionStats(stats.total, into[idx], out_of[idx])
-            data = self.expected_log_trans(p, batch, flat_in[idx])
-            linear = jnp.sum(p["trans_logits"] * stats.total)  # exact, cheap: not subsampled
-            return linear + (M / B) * (data - jnp.sum(p["trans_logits"] * stats.total)) + prior
+            data = self.expected_log_trans(p, batch, flat_in[idx]) - linear
+            return linear + (M / B) * data + prior
 
         opt = self._optimizer()
         grad = jax.grad(lambda p, idx: -objective(p, idx))
