@@ -8,21 +8,21 @@ import jax.numpy as jnp
 from .. import enable_x64
 from ..data import Batch
 from ..model import RARHMM
-from .em import kmeans_init, run_em, run_em_many
+from .em import _kmeans, kmeans_init, run_em, run_em_many
 from .map import run_map
 from .mcmc import fit_nuts
 from .result import FitResult
 
 
-def _prepare(spec: RARHMM, obs, act, lengths):
+def _setup(spec: RARHMM, obs, act, lengths, init):
+    """``(spec, design, init params)``. A FitResult ``init`` brings its own (standardised) spec;
+    otherwise recurrent transitions are standardised on this data (a no-op if already set)."""
     enable_x64()
+    if isinstance(init, FitResult):
+        spec, init = init.spec, init.params
     batch = spec.batch(obs, act, lengths)
     spec = spec.standardized(batch)
-    return spec, spec.design(batch)
-
-
-def _init_params(init):
-    return None if init is None else (init.params if isinstance(init, FitResult) else init)
+    return spec, spec.design(batch), init
 
 
 def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int = 1,
@@ -37,14 +37,11 @@ def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int =
         restarts: k-means initialisations run in parallel (vmapped); the best is kept.
         init: a FitResult or params dict to start from instead (its standardisation is kept).
     """
-    if init is not None and isinstance(init, FitResult):
-        spec = init.spec
     if not (num_iters >= 1 and restarts >= 1):
         raise ValueError(f"num_iters/restarts: expected >= 1, got {num_iters}, {restarts}")
-    spec, d = _prepare(spec, obs, act, lengths) if init is None else (
-        spec, spec.design(spec.batch(obs, act, lengths)))
+    spec, d, init_params = _setup(spec, obs, act, lengths, init)
     r = run_em(spec, d, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol, chunk=chunk,
-               init_params=_init_params(init), progress=progress)
+               init_params=init_params, progress=progress)
     return FitResult(spec=spec, params=r.params, history=r.history, method="em",
                      converged=r.converged, seconds=r.seconds, objectives=r.objectives)
 
@@ -74,14 +71,10 @@ def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int =
 def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0, init=None,
             lengths=None, progress: bool = True) -> FitResult:
     """MAP by L-BFGS on the NumPyro log density, from k-means (or ``init``)."""
-    if init is not None and isinstance(init, FitResult):
-        spec = init.spec
-        d = spec.design(spec.batch(obs, act, lengths))
-    else:
-        spec, d = _prepare(spec, obs, act, lengths)
-    params = _init_params(init)
+    spec, d, params = _setup(spec, obs, act, lengths, init)
     if params is None:
-        params = jax.jit(lambda k: kmeans_init(spec, d, k))(jax.random.key(seed))
+        params = jax.tree.map(lambda x: x[0], _kmeans(spec, False)(
+            jax.random.split(jax.random.key(seed), 1), d))
     params, history, seconds = run_map(spec, d, params, num_steps=num_steps, progress=progress)
     return FitResult(spec=spec, params=params, history=history, method="map", seconds=seconds)
 

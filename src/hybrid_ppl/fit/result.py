@@ -68,20 +68,21 @@ class FitResult:
     def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None):
         """(N, T, H, D) forecasts; ``[n, t, h-1]`` predicts ``x_{t+h}`` from the belief at t
         (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean"."""
+        return self._forecast(self._design(obs, act, lengths), horizon, mode)
+
+    def _forecast(self, d, horizon, mode):
         if mode not in ("mode", "mean"):
             raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
         if not (isinstance(horizon, (int, np.integer)) and horizon >= 1):
             raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
-        d = self._design(obs, act, lengths)
         return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None):
         """Protocol NMSE averaged over sequences: ``{h: value}``."""
         horizons = [int(h) for h in horizons]
-        b = self.spec.batch(obs, act, lengths)
-        pred = self.forecast(b.obs, b.act if self.spec.act_dim else None, max(horizons), mode,
-                             lengths=np.asarray(b.lengths))
-        per_seq = _forecast.nmse(b.obs, pred, np.asarray(b.lengths), horizons,
+        d = self._design(obs, act, lengths)
+        pred = self._forecast(d, max(horizons), mode)
+        per_seq = _forecast.nmse(d.obs, pred, np.asarray(d.lengths), horizons,
                                  self.spec.dynamics.lags - 1)
         return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
 
