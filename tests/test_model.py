@@ -46,7 +46,8 @@ def fits():
 def test_em_objective_equals_numpyro_log_density(fits, name):
     fit, obs, act = fits[name]
     b = fit.spec.batch(obs, act)
-    ld = float(log_density(fit.spec.model, (b.obs, b.act, b.lengths), {}, fit.params)[0])
+    ld = float(log_density(fit.spec.model, (b.obs, b.act, b.lengths, fit.input_stats), {},
+                           fit.params)[0])
     assert np.isfinite(ld)
     assert abs(ld - fit.objective) <= 1e-8 * abs(ld)
 
@@ -73,7 +74,7 @@ def _brute_force_log_marginal(fit, obs, act):
     T = obs.shape[0]
     cov_dyn = np.asarray(spec.dynamics.covariance(fit.params))
     log_T = np.asarray(spec.transitions.log_trans(
-        fit.params, jnp.concatenate([obs[:-1], act[:-1]], -1)))
+        fit.params, fit.input_stats(jnp.concatenate([obs[:-1], act[:-1]], -1))))
     if log_T.ndim == 2:
         log_T = np.broadcast_to(log_T, (T - 1, K, K))
     total = []
@@ -112,6 +113,8 @@ def test_save_load_round_trip_and_arviz(fits, tmp_path):
     for k in fit.params:
         np.testing.assert_array_equal(np.asarray(back.params[k]), np.asarray(fit.params[k]))
     np.testing.assert_array_equal(back.history, fit.history)
+    for got, want in zip(back.input_stats, fit.input_stats, strict=True):
+        np.testing.assert_array_equal(got, want)
     obs, act = fits["neural"][1:]
     np.testing.assert_array_equal(back.log_likelihood(obs, act), fit.log_likelihood(obs, act))
 
@@ -276,7 +279,7 @@ def test_bad_spec_raises_value_error():
 
 def test_divergence_is_reported():
     obs, act = _toy(N=2, T=10)
-    spec = hp.RARHMM(2, 2, 1, transitions=Linear()).standardized(hp.RARHMM(2, 2, 1).batch(obs, act))
+    spec = hp.RARHMM(2, 2, 1, transitions=Linear())
     d = spec.design(spec.batch(obs, act))
     params = spec.init_params(jax.random.key(0))
     params["dyn_cov"] = params["dyn_cov"] * jnp.nan
@@ -288,7 +291,6 @@ def test_iteration_budget_is_exact():
     """num_iters that is not a multiple of the chunk still runs exactly num_iters iterations."""
     obs, act = _toy()
     spec = SPECS["arhmm-sticky"]
-    spec = spec.standardized(spec.batch(obs, act))
     d = spec.design(spec.batch(obs, act))
     r = run_em(spec, d, num_iters=7, chunk=5, tol=0.0, progress=False)
     assert len(r.history) == 8  # 7 E-steps + the objective of the final parameters

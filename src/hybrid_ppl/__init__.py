@@ -1,18 +1,12 @@
 """hybrid-ppl: recurrent auto-regressive HMMs for hybrid dynamics and control, in NumPyro.
 
-Numerics are float64. JAX defaults to float32, so the high-level API (``spec.fit``) calls
-:func:`enable_x64` for you; call it yourself first thing in a notebook if you build JAX arrays
-before touching the library.
+Numerics are float64. JAX defaults to float32 and the library does not change global settings
+behind your back: call :func:`enable_x64` first thing (every public entry point raises a
+``RuntimeError`` saying so otherwise). :func:`enable_compilation_cache` opts in to JAX's
+persistent compilation cache.
 """
 
-import jax
-
-
-def enable_x64() -> None:
-    """Switch JAX to float64 (idempotent). The library assumes it throughout."""
-    jax.config.update("jax_enable_x64", True)
-
-
+from hybrid_ppl.config import enable_compilation_cache, enable_x64, require_x64  # noqa: I001
 from hybrid_ppl import components, envs, inference  # noqa: E402,F401  (envs registers gym ids)
 from hybrid_ppl.components import (  # noqa: E402
     AutoRegressive,
@@ -33,5 +27,6 @@ __version__ = "0.1.0"
 __all__ = [
     "ARHMM", "AutoRegressive", "FitResult", "GaussianRegression", "InitialState",
     "LinearFeedback", "RARHMM", "Recurrent", "Stationary", "components", "controls", "dynamics",
-    "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map", "inference", "transitions",
+    "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map",
+    "inference", "require_x64", "transitions",
 ]

@@ -13,6 +13,35 @@ import jax.numpy as jnp
 import numpy as np
 
 
+class Standardization(NamedTuple):
+    """Per-column statistics of the transition inputs ``[x, u]``: ``loc (D+U,)``, ``scale (D+U,)``.
+
+    Data, not spec: they travel with the :class:`~hybrid_ppl.model.Design` and the fit, so one
+    compiled program serves every dataset of a shape."""
+
+    loc: jax.Array
+    scale: jax.Array
+
+    def __call__(self, v):
+        """``(v - loc) / scale`` for ``v (..., D+U)``."""
+        return (v - self.loc) / self.scale
+
+    @classmethod
+    def identity(cls, dim: int) -> Standardization:
+        return cls(jnp.zeros(dim), jnp.ones(dim))
+
+
+def standardization(batch: Batch) -> Standardization:
+    """Mean and standard deviation of ``[x_t, u_t]`` over the valid steps (scale 1 where a column
+    is constant). Jittable."""
+    v = jnp.concatenate([batch.obs, batch.act], -1)
+    w = batch.valid[..., None].astype(v.dtype)
+    n = jnp.sum(w)
+    loc = jnp.sum(v * w, (0, 1)) / n
+    sd = jnp.sqrt(jnp.sum((v - loc) ** 2 * w, (0, 1)) / n)
+    return Standardization(loc, jnp.where(sd > 1e-12, sd, 1.0))
+
+
 class Batch(NamedTuple):
     """Padded sequences: ``obs (N, T, D)``, ``act (N, T, U)`` (U may be 0), ``lengths (N,)``.
 
@@ -58,11 +87,25 @@ def as_batch(obs, act=None, *, obs_dim: int, act_dim: int, min_length: int = 1,
     """Validate user sequences and pad them into a :class:`Batch`.
 
     Args:
-        obs: (T, D), (N, T, D) or list of (T_n, D).
+        obs: (T, D), (N, T, D), a list of (T_n, D), or a :class:`~hybrid_ppl.envs.Dataset`
+            (then ``act`` comes from it; its all-zero actions are dropped for a model without
+            inputs, like the bouncing ball's).
         act: same layout with U columns, or None when the model has no inputs (U = 0).
         min_length: shortest admissible sequence (e.g. lags + 1).
         lengths: optional (N,) true lengths of an already padded ``(N, T, D)`` batch.
     """
+    from .config import require_x64
+
+    require_x64()
+    if hasattr(obs, "obs") and hasattr(obs, "act"):  # a Dataset
+        if act is not None:
+            raise ValueError("act: pass either a Dataset as obs or act, not both")
+        obs, act = obs.obs, obs.act
+        if act_dim == 0:
+            if np.any(np.asarray(act) != 0):
+                raise ValueError("obs: the Dataset has non-zero actions but the model has "
+                                 "act_dim=0")
+            act = None
     obs_l = _as_list(obs, "obs", obs_dim)
     if act is None:
         if act_dim > 0:
@@ -82,7 +125,8 @@ def as_batch(obs, act=None, *, obs_dim: int, act_dim: int, min_length: int = 1,
     else:
         lens = np.asarray(lengths)
         if lens.shape != (len(obs_l),) or not np.issubdtype(lens.dtype, np.integer):
-            raise ValueError(f"lengths: expected ({len(obs_l)},) integers, got {lens.shape}")
+            raise ValueError(f"lengths: expected an integer array of shape ({len(obs_l)},), got "
+                             f"{lens.dtype} of shape {lens.shape}")
         if np.any(lens > max(len(o) for o in obs_l)):
             raise ValueError("lengths: a length exceeds the padded sequence length")
     if np.any(lens < min_length):

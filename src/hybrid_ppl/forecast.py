@@ -22,12 +22,12 @@ from . import inference
 from .model import RARHMM, Design
 
 
-def _rollout(spec: RARHMM, params, hist, log_belief, future_act, mode: str):
+def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str):
     """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D)."""
 
     def step(carry, u):
         hist, z, b = carry
-        log_T = spec.transitions.log_trans(params, jnp.concatenate([hist[0], u]))
+        log_T = spec.transitions.log_trans(params, input_stats(jnp.concatenate([hist[0], u])))
         means = spec.dynamics.mean(params, spec.dynamics.features(hist, u))  # (K, D)
         if mode == "mode":
             z = jnp.argmax(log_T[z])
@@ -56,7 +56,8 @@ def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "
     hist = jnp.stack([jnp.roll(d.obs, l, axis=1) for l in range(L)], axis=2)  # (N,T,L,D)
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
     fut = d.act[:, idx]  # (N, T, H, U)
-    roll = jax.vmap(jax.vmap(lambda h, b, u: _rollout(spec, params, h, b, u, mode)))
+    roll = jax.vmap(jax.vmap(lambda h, b, u: _rollout(spec, params, d.input_stats, h, b, u,
+                                                      mode)))
     pred = roll(hist, log_filt, fut)
     t = jnp.arange(T)[:, None]
     ok = (t >= L - 1) & (t + 1 + jnp.arange(H)[None, :] <= d.lengths[:, None, None] - 1)
@@ -78,5 +79,9 @@ def nmse(obs, pred, lengths, horizons, first_start: int):
             if starts.size == 0:
                 continue
             y, yhat = obs[n, starts + h], pred[n, starts, h - 1]
-            out[n, j] = np.sum((y - yhat) ** 2) / np.sum((y - y.mean(0)) ** 2)
+            spread = np.sum((y - y.mean(0)) ** 2)
+            if spread == 0:
+                raise ValueError(f"obs[{n}]: the forecast targets at horizon {h} are constant, "
+                                 "so the NMSE (normalised by their variance) is undefined")
+            out[n, j] = np.sum((y - yhat) ** 2) / spread
     return out

@@ -18,7 +18,8 @@ scan forward filter and added with ``numpyro.factor`` (one term per sequence).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import functools
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import jax
@@ -29,15 +30,18 @@ from numpyro.infer.util import log_density
 
 from . import inference
 from .components import AutoRegressive, InitialState, LinearFeedback, Neural, Stationary
-from .components.transitions import Recurrent, TransitionStats
-from .data import Batch, as_batch
+from .components.transitions import TransitionStats
+from .data import Batch, Standardization, as_batch, standardization
 
 
 class Design(NamedTuple):
     """Everything the likelihood needs that does not depend on parameters (computed once).
 
     ``obs (N,T,D)``, ``act (N,T,U)``, ``lengths (N,)``, ``init_mask``/``dyn_mask``/``ctrl_mask``
-    ``(N,T)``, ``dyn_X (N,T,F)``, ``trans_in (N,T-1,D+U)``, ``ctrl_X (N,T,G)``.
+    ``(N,T)``, ``dyn_X (N,T,F)``, ``trans_in (N,T-1,D+U)`` (the *standardised* ``[x_t, u_t]``
+    that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, and ``input_stats`` the
+    :class:`~hybrid_ppl.data.Standardization` used for ``trans_in`` (rollouts standardise their
+    own inputs with it). All of it is data: a Design is a traced argument of compiled programs.
     """
 
     obs: jax.Array
@@ -49,6 +53,7 @@ class Design(NamedTuple):
     trans_in: jax.Array
     ctrl_mask: jax.Array
     ctrl_X: jax.Array
+    input_stats: Standardization
 
 
 @dataclass(frozen=True)
@@ -77,7 +82,7 @@ class RARHMM:
     def __post_init__(self):
         for name, low in (("num_states", 1), ("obs_dim", 1), ("act_dim", 0)):
             v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer)) and v >= low):
+            if isinstance(v, bool) or not (isinstance(v, (int, np.integer)) and v >= low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         if self.controls is not None and self.act_dim == 0:
             raise ValueError("controls: a closed-loop model needs act_dim >= 1")
@@ -92,12 +97,15 @@ class RARHMM:
         return as_batch(obs, act, obs_dim=self.obs_dim, act_dim=self.act_dim,
                         min_length=self.min_length, lengths=lengths)
 
-    def design(self, batch: Batch) -> Design:
+    def design(self, batch: Batch, input_stats: Standardization | None = None) -> Design:
+        """Features of validated data; ``input_stats`` defaults to this batch's own statistics."""
         obs, act, lengths = batch
         T = obs.shape[1]
         valid = jnp.arange(T)[None, :] < lengths[:, None]
         t = jnp.arange(T)[None, :]
         L = self.dynamics.lags
+        stats = standardization(batch) if input_stats is None else input_stats
+        stats = Standardization(*(jnp.asarray(x, obs.dtype) for x in stats))
         if self.controls is not None:
             ctrl_X = self.controls.design(obs)
             ctrl_mask = valid & (t >= self.controls.lags)
@@ -107,23 +115,9 @@ class RARHMM:
             obs=obs, act=act, lengths=lengths,
             init_mask=valid & (t < L), dyn_mask=valid & (t >= L),
             dyn_X=self.dynamics.design(obs, act),
-            trans_in=jnp.concatenate([obs[:, :-1], act[:, :-1]], -1),
-            ctrl_mask=ctrl_mask, ctrl_X=ctrl_X,
+            trans_in=stats(jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)),
+            ctrl_mask=ctrl_mask, ctrl_X=ctrl_X, input_stats=stats,
         )
-
-    def standardized(self, batch: Batch) -> RARHMM:
-        """A copy whose recurrent transitions standardise [x, u] with this data's statistics.
-
-        A spec whose transitions already carry ``loc``/``scale`` is returned unchanged, so one
-        standardisation (e.g. from a whole data pool) can be shared by many fits."""
-        if not isinstance(self.transitions, Recurrent) or self.transitions.loc is not None:
-            return self
-        v = np.concatenate([np.asarray(batch.obs), np.asarray(batch.act)], -1)
-        v = v[np.asarray(batch.valid)]
-        loc, scale = v.mean(0), v.std(0)
-        scale = np.where(scale > 1e-12, scale, 1.0)
-        tr = replace(self.transitions, loc=tuple(map(float, loc)), scale=tuple(map(float, scale)))
-        return replace(self, transitions=tr)
 
     # ---- the model -------------------------------------------------------------------------
     @property
@@ -151,14 +145,17 @@ class RARHMM:
             )
         return self.initial.log_pi0(params), self.transitions.log_trans(params, d.trans_in), ll
 
-    def model(self, obs, act=None, lengths=None):
-        """The NumPyro model. ``obs (N,T,D)``, ``act (N,T,U)`` padded, ``lengths (N,)``."""
+    def model(self, obs, act=None, lengths=None, input_stats=None):
+        """The NumPyro model. ``obs (N,T,D)``, ``act (N,T,U)`` padded, ``lengths (N,)``;
+        ``input_stats``: the transition inputs' :class:`~hybrid_ppl.data.Standardization`
+        (default: the data's own, as ``fit`` uses)."""
         obs = jnp.asarray(obs)
         N, T = obs.shape[:2]
         act = jnp.zeros((N, T, 0)) if act is None else jnp.asarray(act)
         lengths = jnp.full((N,), T) if lengths is None else jnp.asarray(lengths)
         params = self.sample_params()
-        log_pi0, log_trans, log_lik = self.potentials(params, self.design(Batch(obs, act, lengths)))
+        d = self.design(Batch(obs, act, lengths), input_stats)
+        log_pi0, log_trans, log_lik = self.potentials(params, d)
         with numpyro.plate("sequences", N):
             numpyro.factor("chain", _log_marginal(log_pi0, log_trans, log_lik, lengths))
 
@@ -227,3 +224,9 @@ def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM: 
 def _log_marginal(log_pi0, log_trans, log_lik, lengths):
     """(N,) log p(sequence) by the scan forward filter (jittable, no value checks)."""
     return inference.filter_batch_kernel(log_pi0, log_trans, log_lik, lengths).log_marginal
+
+
+@functools.lru_cache(maxsize=64)
+def compiled_design(spec: RARHMM):
+    """``jit(spec.design)``, cached per spec: a new dataset of a seen shape compiles nothing."""
+    return jax.jit(spec.design)

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import numpyro
 import numpyro.distributions as dist
 import optax
@@ -24,6 +25,16 @@ from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
 
 from .features import monomials, num_monomials
+
+
+class RecurrentOptState(NamedTuple):
+    """What the gradient M-step carries across EM iterations: Adam's state, a step-size
+    multiplier (halved when the monotone guard rejects the steps, doubled back towards 1 when it
+    accepts) and the key that draws each iteration's mini-batches."""
+
+    adam: object
+    step_scale: jax.Array
+    key: jax.Array
 
 
 class TransitionStats(NamedTuple):
@@ -69,13 +80,17 @@ class Stationary:
         """(K, K) log transition matrix (inputs are ignored)."""
         return jnp.log(params["trans_probs"])
 
-    def init_opt(self, params):
+    def init_opt(self, params, key):
         return ()
 
     def m_step(self, params, opt_state, stats, inputs):
-        """Closed form from the expected transition counts ``stats.total (K, K)``."""
-        counts = stats.total + self._alpha(stats.total.shape[-1]) - 1.0
-        return {"trans_probs": counts / counts.sum(-1, keepdims=True)}, opt_state
+        """Closed form from the expected transition counts ``stats.total (K, K)``; a row with no
+        counts and no prior mass (concentration 1, a state nobody visits) becomes uniform."""
+        K = stats.total.shape[-1]
+        counts = stats.total + self._alpha(K) - 1.0
+        rows = counts.sum(-1, keepdims=True)
+        probs = jnp.where(rows > 0, counts / jnp.where(rows > 0, rows, 1.0), 1.0 / K)
+        return {"trans_probs": probs}, opt_state
 
 
 def Sticky(stickiness: float = 10.0, concentration: float = 2.0) -> Stationary:  # noqa: N802
@@ -99,7 +114,8 @@ class _MLP(nn.Module):
 
 @dataclass(frozen=True)
 class Recurrent:
-    """Input-driven transitions ``logits_ij(v) = R_ij + g_j(v)``.
+    """Input-driven transitions ``logits_ij(v) = R_ij + g_j(v)``, ``v`` the standardised
+    ``[x, u]`` (the statistics are data: :class:`~hybrid_ppl.data.Standardization`).
 
     Args:
         kind: "linear", "polynomial" or "neural".
@@ -107,11 +123,11 @@ class Recurrent:
         hidden: hidden layer widths (kind="neural"); activation: a flax.linen activation name.
         logit_scale, weight_scale: prior std of R and of the input weights (Normal priors).
         num_steps, learning_rate, batch_size: Adam steps per M-step on mini-batches of
-            ``batch_size`` transitions (``None``: full batch). The optimiser state carries over
-            EM iterations, and a step that would lower the full objective is rejected, so EM
-            stays monotone. Measured (benchmarks/README.md): 20 mini-batch steps of 256 cost
-            about what 2 full-batch steps do and forecast 1.5-2x better at h = 25.
-        loc, scale: input standardisation (set from the training data by ``fit``).
+            ``batch_size`` transitions (``None``: full batch), drawn afresh every EM iteration
+            from the non-padded transitions. The optimiser state carries over EM iterations;
+            steps that would lower the full objective are rejected and the step size halves
+            (it doubles back on acceptance), so EM stays monotone and stalls only where the
+            gradient steps cannot improve.
     """
 
     kind: str = "neural"
@@ -123,29 +139,32 @@ class Recurrent:
     num_steps: int = 20
     learning_rate: float = 1e-2
     batch_size: int | None = 256
-    loc: tuple[float, ...] | None = None
-    scale: tuple[float, ...] | None = None
 
     stationary = False
+    gradient_m_step = True  # the M-step climbs whatever prior sample() defines
 
     def __post_init__(self):
         if self.kind not in ("linear", "polynomial", "neural"):
             raise ValueError(f"kind: expected linear, polynomial or neural, got {self.kind!r}")
-        if self.kind == "polynomial" and not self.degree >= 1:
-            raise ValueError(f"degree: expected >= 1, got {self.degree}")
-        if self.kind == "neural" and not all(h >= 1 for h in self.hidden):
-            raise ValueError(f"hidden: expected positive widths, got {self.hidden}")
-        if self.num_steps < 1:
-            raise ValueError(f"num_steps: expected >= 1, got {self.num_steps}")
-        if self.batch_size is not None and self.batch_size < 1:
-            raise ValueError(f"batch_size: expected None or >= 1, got {self.batch_size}")
+        if self.kind == "polynomial" and not _is_int(self.degree, 1):
+            raise ValueError(f"degree: expected an integer >= 1, got {self.degree!r}")
+        if self.kind == "neural":
+            if not (isinstance(self.hidden, tuple) and all(_is_int(h, 1) for h in self.hidden)):
+                raise ValueError(f"hidden: expected a tuple of positive integer widths such as "
+                                 f"(24,), got {self.hidden!r}")
+            if not callable(getattr(nn, str(self.activation), None)):
+                raise ValueError(f"activation: expected a flax.linen activation name such as "
+                                 f"'relu' or 'tanh', got {self.activation!r}")
+        if not _is_int(self.num_steps, 1):
+            raise ValueError(f"num_steps: expected an integer >= 1, got {self.num_steps!r}")
+        if self.batch_size is not None and not _is_int(self.batch_size, 1):
+            raise ValueError(f"batch_size: expected None or an integer >= 1, got "
+                             f"{self.batch_size!r}")
+        for name in ("logit_scale", "weight_scale", "learning_rate"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"{name}: expected a positive number, got {getattr(self, name)!r}")
 
     # ---- features -------------------------------------------------------------------------
-    def standardize(self, v):
-        if self.loc is None:
-            return v
-        return (v - jnp.asarray(self.loc)) / jnp.asarray(self.scale)
-
     def _num_features(self, in_dim):
         return num_monomials(in_dim, self.degree) if self.kind == "polynomial" else in_dim
 
@@ -192,8 +211,7 @@ class Recurrent:
         lead = inputs.shape[:-1]
         return self._g_flat(params, inputs.reshape(-1, inputs.shape[-1])).reshape(lead + (-1,))
 
-    def _g_flat(self, params, inputs):
-        v = self.standardize(inputs)
+    def _g_flat(self, params, v):
         if self.kind == "neural":
             tree = {
                 lay: {p: params[f"trans_net/{lay}.{p}"] for p in ("kernel", "bias")}
@@ -204,7 +222,8 @@ class Recurrent:
         return feats @ params["trans_weights"].T
 
     def log_trans(self, params: dict, inputs):
-        """``inputs (..., P)`` = [x_{t-1}, u_{t-1}] -> (..., K, K) log transition matrices."""
+        """``inputs (..., P)`` = standardised [x_{t-1}, u_{t-1}] -> (..., K, K) log transition
+        matrices."""
         logits = params["trans_logits"] + self._g(params, inputs)[..., None, :]
         return jax.nn.log_softmax(logits, axis=-1)
 
@@ -212,8 +231,8 @@ class Recurrent:
     def _optimizer(self):
         return optax.adam(self.learning_rate)
 
-    def init_opt(self, params):
-        return self._optimizer().init(params)
+    def init_opt(self, params, key):
+        return RecurrentOptState(self._optimizer().init(params), jnp.ones(()), key)
 
     def expected_log_trans(self, params: dict, stats: TransitionStats, inputs):
         """``sum_t sum_ij pairwise[t,i,j] log_trans[t,i,j]`` from :class:`TransitionStats`,
@@ -226,17 +245,21 @@ class Recurrent:
         lse = (g_max + r_max + jnp.log(jnp.exp(g - g_max) @ jnp.exp(R - r_max[:, None]).T))
         return jnp.sum(R * total) + jnp.sum(g * into) - jnp.sum(out_of * lse)
 
-    def m_step(self, params, opt_state, stats: TransitionStats, inputs):
-        """``num_steps`` Adam steps on sum_t sum_ij pairwise * log_trans + log prior (full batch,
-        or mini-batches of ``batch_size`` transitions cycling through a fixed shuffle, the
-        data term rescaled to the full size); the result is kept only if it does not lower the
-        full objective."""
+    def m_step(self, params, opt_state: RecurrentOptState, stats: TransitionStats, inputs):
+        """``num_steps`` Adam steps on sum_t sum_ij pairwise * log_trans + log prior: full batch,
+        or mini-batches of ``batch_size`` transitions from a fresh shuffle of the non-padded
+        ones (the data term rescaled to their number). The result is kept only if it does not
+        lower the full objective; otherwise the step size halves for the next M-step."""
         K, P = stats.total.shape[-1], inputs.shape[-1]
         into, out_of = stats.into.reshape(-1, K), stats.out_of.reshape(-1, K)
         flat_in = inputs.reshape(-1, P)
         M = flat_in.shape[0]
         B = M if self.batch_size is None else min(self.batch_size, M)
-        order = jax.random.permutation(jax.random.key(0), M)  # a constant of the program
+        key, k_shuffle = jax.random.split(opt_state.key)
+        real = jnp.sum(out_of, -1) > 0  # padded transitions carry no posterior mass
+        num_real = jnp.maximum(jnp.sum(real), 1)
+        # a uniform shuffle of the real transitions, padded ones sorted behind them
+        order = jnp.argsort(jnp.where(real, jax.random.uniform(k_shuffle, (M,)), 2.0))
 
         def objective(p, idx=None):
             prior = log_density(lambda: self.sample(K, P), (), {}, p)[0]
@@ -245,24 +268,32 @@ class Recurrent:
             linear = jnp.sum(p["trans_logits"] * stats.total)  # exact and cheap: not subsampled
             batch = TransitionStats(stats.total, into[idx], out_of[idx])
             data = self.expected_log_trans(p, batch, flat_in[idx]) - linear
-            return linear + (M / B) * data + prior
+            return linear + (num_real / B) * data + prior
 
         opt = self._optimizer()
         grad = jax.grad(lambda p, idx: -objective(p, idx))
 
         def step(carry, s):
             p, st = carry
-            idx = None if B == M else order[(s * B + jnp.arange(B)) % M]
+            idx = None if B == M else order[(s * B + jnp.arange(B)) % num_real]
             updates, st = opt.update(grad(p, idx), st, p)
+            updates = jax.tree.map(lambda u: opt_state.step_scale * u, updates)
             return (optax.apply_updates(p, updates), st), None
 
         before = objective(params)
-        (new, new_state), _ = jax.lax.scan(
-            step, (params, opt_state), jnp.arange(self.num_steps)
+        (new, new_adam), _ = jax.lax.scan(
+            step, (params, opt_state.adam), jnp.arange(self.num_steps)
         )
         better = objective(new) >= before
         keep = lambda a, b: jnp.where(better, a, b)  # noqa: E731
-        return jax.tree.map(keep, new, params), jax.tree.map(keep, new_state, opt_state)
+        scale = jnp.where(better, jnp.minimum(1.0, 2.0 * opt_state.step_scale),
+                          0.5 * opt_state.step_scale)
+        return jax.tree.map(keep, new, params), RecurrentOptState(
+            jax.tree.map(keep, new_adam, opt_state.adam), scale, key)
+
+
+def _is_int(v, low: int) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low
 
 
 def Linear(**kw) -> Recurrent:  # noqa: N802
@@ -277,4 +308,6 @@ def Polynomial(degree: int = 2, **kw) -> Recurrent:  # noqa: N802
 
 def Neural(hidden: tuple[int, ...] = (24,), **kw) -> Recurrent:  # noqa: N802
     """Recurrent transitions through an MLP (flax, registered with ``random_flax_module``)."""
-    return Recurrent(kind="neural", hidden=tuple(hidden), **kw)
+    if isinstance(hidden, list):
+        hidden = tuple(hidden)
+    return Recurrent(kind="neural", hidden=hidden, **kw)

@@ -24,9 +24,9 @@ OBSERVATIONS = ("joint", "trig")
 
 def ensure_x64() -> None:
     """The library computes in float64 (see :func:`hybrid_ppl.enable_x64`)."""
-    import hybrid_ppl
+    from ..config import require_x64
 
-    hybrid_ppl.enable_x64()
+    require_x64()
 
 
 def wrap(angle: jax.Array) -> jax.Array:

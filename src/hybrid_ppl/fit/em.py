@@ -18,18 +18,32 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from .. import enable_x64, inference
+from .. import inference
+from ..config import require_x64
 from ..model import RARHMM, Design
 
 
 class EMState(NamedTuple):
-    params: dict
-    opt_state: object
-    objective: jax.Array  # objective of the params before the last M-step
+    params: dict  # the current estimate (output of the last M-step)
+    prev: dict  # the estimate before it, whose objective is ``objective``
+    opt_state: object  # the transitions' M-step state (see ``init_opt``)
+    objective: jax.Array  # objective of ``prev``: the last finite one (-inf before any)
     done: jax.Array  # converged, diverged or out of iterations
     converged: jax.Array
     diverged: jax.Array
     iters_left: jax.Array
+
+
+def init_state(spec: RARHMM, params: dict, key, num_iters) -> EMState:
+    """EM state for one run from ``params``; ``key`` seeds the transitions' mini-batches."""
+    opt_state = spec.transitions.init_opt(_trans(params), key)
+    false = jnp.zeros((), bool)
+    return EMState(params, params, opt_state, jnp.array(-jnp.inf), false, false, false,
+                   jnp.asarray(num_iters, jnp.int32))
+
+
+def _trans(params: dict) -> dict:
+    return {k: v for k, v in params.items() if k.startswith("trans")}
 
 
 def e_step(spec: RARHMM, params: dict, d: Design):
@@ -41,18 +55,22 @@ def e_step(spec: RARHMM, params: dict, d: Design):
     return post, jnp.sum(post.log_marginal) + spec.log_prior(params)
 
 
-def em_step(spec: RARHMM, d: Design, tol: float, state: EMState) -> tuple[EMState, jax.Array]:
-    """One EM iteration (skipped, returning NaN, once the state is done)."""
+def em_step(spec: RARHMM, d: Design, tol, state: EMState) -> tuple[EMState, jax.Array]:
+    """One EM iteration (skipped, returning NaN, once the state is done). ``tol`` may be traced.
+
+    If the current estimate has a non-finite objective, EM stops and falls back to the last
+    estimate whose objective was finite (``state.prev``)."""
 
     def run(s: EMState):
         post, obj = e_step(spec, s.params, d)
         params, opt_state = spec.m_step(s.params, s.opt_state, d, post.smoothed, post.pairwise)
         finite = jnp.isfinite(obj)
         converged = jnp.abs(obj - s.objective) <= tol * jnp.abs(obj)
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(finite, x, y), a, b)  # noqa: E731
         new = EMState(
-            params=jax.tree.map(keep, params, s.params),
-            opt_state=jax.tree.map(keep, opt_state, s.opt_state),
+            params=pick(params, s.prev),
+            prev=pick(s.params, s.prev),
+            opt_state=pick(opt_state, s.opt_state),
             objective=jnp.where(finite, obj, s.objective),
             done=converged | ~finite | (s.iters_left <= 1),
             converged=converged & finite,
@@ -65,6 +83,38 @@ def em_step(spec: RARHMM, d: Design, tol: float, state: EMState) -> tuple[EMStat
         return s, jnp.array(jnp.nan, dtype=s.objective.dtype)
 
     return jax.lax.cond(state.done, skip, run, state)
+
+
+def _defined_by(cls, name: str):
+    return next((c for c in cls.__mro__ if name in vars(c)), None)
+
+
+def check_m_steps(spec: RARHMM) -> None:
+    """Refuse a spec whose closed-form M-step would not maximise its own model: a component
+    (or prior) subclass that overrides its prior (``sample``) or likelihood (``log_lik``) but
+    inherits the conjugate ``m_step``. (Recurrent transitions take gradient steps on whatever
+    ``sample`` defines, so they are exempt.)"""
+    parts = {"initial": spec.initial, "dynamics": spec.dynamics, "transitions": spec.transitions,
+             "controls": spec.controls}
+    for name, part in list(parts.items()):
+        for attr in ("gaussian", "prior"):
+            if hasattr(part, attr):
+                parts[f"{name}.{attr}"] = getattr(part, attr)
+    for name, part in parts.items():
+        if part is None or getattr(part, "gradient_m_step", False):
+            continue
+        cls = type(part)
+        solver = _defined_by(cls, "m_step")
+        for method in ("sample", "log_lik"):
+            owner = _defined_by(cls, method)
+            if owner is not None and solver is not None and owner is not solver \
+                    and issubclass(owner, solver):
+                raise ValueError(
+                    f"{name}: {cls.__name__} overrides {method}() but inherits the closed-form "
+                    f"m_step() of {solver.__name__}, which maximises only that class's "
+                    "conjugate model; EM would report an objective it does not maximise. "
+                    "Override m_step() too, or fit with method='map'."
+                )
 
 
 def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
@@ -98,24 +148,35 @@ def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
     hard = hard * (jnp.arange(T)[None, :] < d.lengths[:, None])[..., None]
     pairwise = hard[:, :-1, :, None] * hard[:, 1:, None, :]
     template = spec.init_params(k_trans)
-    opt_state = spec.transitions.init_opt(
-        {k: v for k, v in template.items() if k.startswith("trans")}
-    )
+    opt_state = spec.transitions.init_opt(_trans(template), k_trans)
     params, _ = spec.m_step(template, opt_state, d, hard, pairwise)
     return params
 
 
 # Compiled programs are cached per (hashable) spec, so fits of same-shaped data reuse them.
 # Arrays carry a leading restart axis R, and with ``many`` a dataset axis S before it.
-def _batched(fn, many: bool):
-    inner = jax.vmap(fn, in_axes=(0, None))  # restarts share the data
-    return jax.vmap(inner, in_axes=(0, 0)) if many else inner
+def _batched(fn, many: bool, runs=(0, None), datasets=(0, 0)):
+    """vmap over restarts (``runs``: the in_axes; by default the data, second, is shared), and
+    with ``many`` over datasets as well (``datasets``: the in_axes of that outer map)."""
+    inner = jax.vmap(fn, in_axes=runs)
+    return jax.vmap(inner, in_axes=datasets) if many else inner
 
 
 @functools.lru_cache(maxsize=64)
-def _chunk_runner(spec: RARHMM, tol: float, chunk: int, many: bool):
-    step = _batched(lambda s, d: em_step(spec, d, tol, s), many)
-    return jax.jit(lambda s, d: jax.lax.scan(lambda c, _: step(c, d), s, None, length=chunk))
+def _init_states(spec: RARHMM, many: bool):
+    return jax.jit(_batched(lambda p, k, n: init_state(spec, p, k, n), many, (0, 0, None),
+                            (0, 0, None)))
+
+
+@functools.lru_cache(maxsize=64)
+def _chunk_runner(spec: RARHMM, chunk: int, many: bool):
+    step = _batched(lambda s, d, tol: em_step(spec, d, tol, s), many, (0, None, None),
+                    (0, 0, None))
+
+    def run(s, d, tol):
+        return jax.lax.scan(lambda c, _: step(c, d, tol), s, None, length=chunk)
+
+    return jax.jit(run)
 
 
 @functools.lru_cache(maxsize=64)
@@ -154,29 +215,27 @@ def run_em_many(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int 
 
 def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10,
          init_params=None, progress=True) -> list[EMFit]:
-    enable_x64()
+    require_x64()
     S = d.obs.shape[0] if many else 1
     lead = (S, restarts) if many else (restarts,)
-    keys = jax.random.split(jax.random.key(seed), lead)
+    # the same restart keys for every dataset: each fit equals fit_em on its dataset alone
+    keys = jnp.broadcast_to(jax.random.split(jax.random.key(seed), restarts), lead)
     if init_params is None:
         params = _kmeans(spec, many)(keys, d)
     else:
         params = jax.tree.map(
             lambda x: jnp.broadcast_to(jnp.asarray(x), lead + jnp.shape(x)), init_params
         )
-    trans = {k: v for k, v in params.items() if k.startswith("trans")}
-    init_opt = spec.transitions.init_opt
-    opt_state = jax.vmap(jax.vmap(init_opt))(trans) if many else jax.vmap(init_opt)(trans)
-    false = jnp.zeros(lead, bool)
-    state = EMState(params, opt_state, jnp.full(lead, -jnp.inf), false, false, false,
-                    jnp.full(lead, num_iters))
-    run_chunk = _chunk_runner(spec, float(tol), int(chunk), many)
+    opt_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys.reshape(-1)).reshape(lead)
+    state = _init_states(spec, many)(params, opt_keys, num_iters)
+    run_chunk = _chunk_runner(spec, int(chunk), many)
+    tol = jnp.asarray(tol, float)
     history = []
     t0 = time.perf_counter()
     bar = tqdm(total=num_iters, desc="EM", disable=not progress, leave=False)
     it = 0
     while it < num_iters:
-        state, objs = run_chunk(state, d)  # objs (chunk, *lead)
+        state, objs = run_chunk(state, d, tol)  # objs (chunk, *lead)
         objs = np.asarray(objs).reshape(chunk, S, restarts)  # the one host sync per chunk
         history.append(objs)
         n = min(chunk, num_iters - it)
@@ -191,23 +250,29 @@ def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10
     history = np.concatenate(history, 0)[:num_iters]  # (iters, S, R)
     seconds = time.perf_counter() - t0
 
-    # objective of the final parameters (after the last M-step)
-    final = np.asarray(_final_objective(spec, many)(state.params, d)).reshape(S, restarts)
-    diverged = np.asarray(state.diverged).reshape(S, restarts) | ~np.isfinite(final)
+    # objective of the final parameters (after the last M-step); where it is not finite, the
+    # last estimate whose objective was
+    final = _final_objective(spec, many)(state.params, d)
+    ok = jnp.isfinite(final)
+    params = jax.tree.map(lambda new, old: jnp.where(_expand(ok, new), new, old),
+                          state.params, state.prev)
+    final = np.asarray(jnp.where(ok, final, state.objective)).reshape(S, restarts)
+    diverged = np.asarray(state.diverged | ~ok).reshape(S, restarts)
     converged = np.asarray(state.converged).reshape(S, restarts)
-    if np.any(np.all(diverged, -1)):
+    if np.any(np.all(~np.isfinite(final), -1)):
         raise FloatingPointError(
-            "EM diverged in every restart (the objective became NaN/Inf); check the data scale "
-            "or strengthen the priors (e.g. noise_scale)."
+            "EM diverged in every restart (the objective was never finite); check the data "
+            "scale or strengthen the priors (e.g. noise_scale)."
         )
     if np.any(diverged):
-        warnings.warn(f"EM diverged in {int(diverged.sum())} of {diverged.size} restarts; they "
-                      "were dropped", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"EM met a non-finite objective in {int(diverged.sum())} of "
+                      f"{diverged.size} runs; they keep their last finite estimate",
+                      RuntimeWarning, stacklevel=3)
     flat = jax.tree.map(lambda x: np.asarray(x).reshape((S, restarts) + x.shape[len(lead):]),
-                        state.params)
+                        params)
     fits = []
     for i in range(S):
-        score = np.where(diverged[i], -np.inf, final[i])
+        score = np.where(np.isfinite(final[i]), final[i], -np.inf)
         best = int(np.argmax(score))
         hist = history[:, i, best]
         fits.append(EMFit(
@@ -219,3 +284,8 @@ def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10
             seconds=seconds,
         ))
     return fits
+
+
+def _expand(mask, x):
+    """``mask`` (lead) broadcast against ``x`` (lead + event)."""
+    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))

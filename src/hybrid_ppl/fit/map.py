@@ -31,7 +31,7 @@ def run_map(spec: RARHMM, d: Design, init_params: dict, *, num_steps: int = 500,
     Returns ``(params, history (steps,), seconds)``.
     """
     transforms = site_transforms(spec, init_params)
-    args = (d.obs, d.act, d.lengths)
+    args = (d.obs, d.act, d.lengths, d.input_stats)
 
     def constrain(u):
         return {k: transforms[k](v) for k, v in u.items()}

@@ -22,20 +22,20 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init: FitResult | None = None,
     :meth:`FitResult.to_arviz`), ``sample_stats`` and the per-sequence log likelihood
     ``log_likelihood/chain (chain, draw, sequence)`` (for LOO / WAIC).
 
-    ``init``: a FitResult whose parameters (and standardised spec) start every chain; without it
-    NUTS starts from the prior median of each site.
+    ``init``: a FitResult (or params dict) whose values start every chain; the spec stays the
+    caller's (the structures must agree) and a FitResult's input standardisation is kept.
+    Without it NUTS starts from the prior median of each site.
     """
-    if init is not None:
-        spec = init.spec
-    b = spec.batch(obs, act, lengths)
-    strategy = init_to_median if init is None else init_to_value(values=dict(init.params))
+    from . import _setup
+
+    d, params, input_stats = _setup(spec, obs, act, lengths, init)
+    strategy = init_to_median if params is None else init_to_value(values=dict(params))
     kernel = NUTS(spec.model, init_strategy=strategy, **nuts_kwargs)
     mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
                 chain_method="vectorized", progress_bar=progress)
-    mcmc.run(jax.random.key(seed), b.obs, b.act, b.lengths)
+    mcmc.run(jax.random.key(seed), d.obs, d.act, d.lengths, input_stats)
     draws = mcmc.get_samples(group_by_chain=True)
     stats = {k: np.asarray(v) for k, v in mcmc.get_extra_fields(group_by_chain=True).items()}
-    d = spec.design(b)
     log_lik = jax.jit(jax.vmap(jax.vmap(lambda p: spec.log_joint(p, d))))(draws)
     return to_datatree(spec, draws, {"sample_stats": stats,
                                      "log_likelihood": {"chain": np.asarray(log_lik)}})

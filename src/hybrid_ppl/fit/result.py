@@ -14,7 +14,11 @@ import numpy as np
 
 from .. import components, inference
 from .. import forecast as _forecast
-from ..model import RARHMM
+from ..config import require_x64
+from ..data import Standardization
+from ..model import RARHMM, compiled_design
+
+_FORMAT = "hybrid_ppl.FitResult/2"
 
 
 @dataclass(frozen=True)
@@ -26,6 +30,8 @@ class FitResult:
         params: ``{site name: array}`` -- the NumPyro sites of ``spec.model``.
         history: objective ``log p(data | theta) + log p(theta)`` per EM iteration (or MAP step).
         method, converged, seconds, objectives (final objective of each restart).
+        input_stats: the :class:`~hybrid_ppl.data.Standardization` of the transition inputs the
+            parameters were fitted with (``None``: no standardisation).
     """
 
     spec: RARHMM
@@ -35,13 +41,22 @@ class FitResult:
     converged: bool = False
     seconds: float = float("nan")
     objectives: np.ndarray | None = None
+    input_stats: Standardization | None = None
+
+    def __post_init__(self):
+        require_x64()
+        if self.input_stats is None:
+            stats = Standardization.identity(self.spec.obs_dim + self.spec.act_dim)
+        else:
+            stats = Standardization(*(jnp.asarray(x, float) for x in self.input_stats))
+        object.__setattr__(self, "input_stats", stats)
 
     @property
     def objective(self) -> float:
         return float(self.history[-1])
 
     def _design(self, obs, act, lengths=None):
-        return self.spec.design(self.spec.batch(obs, act, lengths))
+        return compiled_design(self.spec)(self.spec.batch(obs, act, lengths), self.input_stats)
 
     # ---- inference on (new) data -----------------------------------------------------------
     def log_likelihood(self, obs, act=None, lengths=None):
@@ -73,12 +88,25 @@ class FitResult:
     def _forecast(self, d, horizon, mode):
         if mode not in ("mode", "mean"):
             raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
-        if not (isinstance(horizon, (int, np.integer)) and horizon >= 1):
+        if isinstance(horizon, bool) or not (isinstance(horizon, (int, np.integer))
+                                             and horizon >= 1):
             raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
+        first = self.spec.dynamics.lags - 1  # the first start a forecast can condition on
+        longest = int(np.max(np.asarray(d.lengths)))
+        if horizon > longest - 1 - first:
+            raise ValueError(f"horizon: {horizon} steps ahead leaves no forecast target in "
+                             f"sequences of at most {longest} steps (lags "
+                             f"{self.spec.dynamics.lags})")
         return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None):
         """Protocol NMSE averaged over sequences: ``{h: value}``."""
+        horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
+        if not horizons or not all(
+            isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1
+            for h in horizons
+        ):
+            raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
         horizons = [int(h) for h in horizons]
         d = self._design(obs, act, lengths)
         pred = self._forecast(d, max(horizons), mode)
@@ -101,7 +129,8 @@ class FitResult:
         if act.shape != (N, T, U):
             raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
         keys = jax.random.split(jax.random.key(seed), N)
-        return tuple(np.asarray(a) for a in _sample(spec, self.params, keys, jnp.asarray(act)))
+        return tuple(np.asarray(a) for a in _sample(spec, self.params, self.input_stats, keys,
+                                                    jnp.asarray(act)))
 
     # ---- views, persistence, ArviZ ---------------------------------------------------------
     def dynamics_matrices(self) -> dict:
@@ -114,8 +143,10 @@ class FitResult:
     def save(self, path) -> None:
         """npz with every parameter (bit-exact), the history and the spec as JSON."""
         arrays = {f"param:{k}": np.asarray(v) for k, v in self.params.items()}
+        arrays.update({f"input_stats:{k}": np.asarray(v)
+                       for k, v in self.input_stats._asdict().items()})
         meta = {"spec": _to_json(self.spec), "method": self.method, "converged": self.converged,
-                "seconds": self.seconds, "format": "hybrid_ppl.FitResult/1"}
+                "seconds": self.seconds, "format": _FORMAT}
         with open(path, "wb") as f:  # exactly this path (np.savez would append .npz)
             np.savez(f, history=self.history, meta=json.dumps(meta),
                      objectives=np.asarray([] if self.objectives is None else self.objectives),
@@ -123,13 +154,21 @@ class FitResult:
 
     @classmethod
     def load(cls, path) -> FitResult:
+        """Inverse of :meth:`save` (bit-exact, float64)."""
+        require_x64()
         with np.load(path, allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
+            if meta.get("format") != _FORMAT:
+                raise ValueError(f"path: {path} holds format {meta.get('format')!r}, this "
+                                 f"library reads {_FORMAT!r}")
             params = {k[len("param:"):]: jnp.asarray(f[k]) for k in f.files
                       if k.startswith("param:")}
+            stats = Standardization(jnp.asarray(f["input_stats:loc"]),
+                                    jnp.asarray(f["input_stats:scale"]))
             return cls(spec=_from_json(meta["spec"]), params=params, history=f["history"],
                        method=meta["method"], converged=meta["converged"],
-                       seconds=meta["seconds"], objectives=f["objectives"])
+                       seconds=meta["seconds"], objectives=f["objectives"],
+                       input_stats=stats)
 
     def to_arviz(self):
         """The point estimate as an ArviZ ``DataTree`` (chain=1, draw=1) with named dims."""
@@ -191,7 +230,7 @@ def _log_joint(spec, params, d):
 
 
 @partial(jax.jit, static_argnums=0)
-def _sample(spec: RARHMM, params, keys, act):
+def _sample(spec: RARHMM, params, input_stats, keys, act):
     """Ancestral sampling, vmapped over sequences; act (N, T, U)."""
     D, L = spec.obs_dim, spec.dynamics.lags
     M = spec.controls.lags if spec.controls is not None else 0
@@ -206,7 +245,8 @@ def _sample(spec: RARHMM, params, keys, act):
             hist, z_prev, u_prev = carry  # hist (W, D) newest first: x_{t-1}, ...
             t, u_given, k = inp
             k_z, k_x, k_u = jax.random.split(k, 3)
-            log_T = spec.transitions.log_trans(params, jnp.concatenate([hist[0], u_prev]))
+            log_T = spec.transitions.log_trans(
+                params, input_stats(jnp.concatenate([hist[0], u_prev])))
             log_p = jnp.where(t == 0, spec.initial.log_pi0(params), log_T[z_prev])
             z = jax.random.categorical(k_z, log_p).astype(jnp.int32)
             mean_dyn = spec.dynamics.mean(params, spec.dynamics.features(hist[:L], u_prev))[z]
