@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 import hybrid_ppl as hp
-from hybrid_ppl.fit.em import EMState, em_step, kmeans_init
+from hybrid_ppl.fit.em import em_step, init_state, kmeans_init
 
 hp.enable_x64()
 
@@ -35,14 +35,10 @@ def main():
     kw.update({} if args.lr is None else {"learning_rate": args.lr})
     kw.update({} if args.batch is None else {"batch_size": args.batch})
     spec = hp.RARHMM(5, 3, 1, transitions=hp.components.Neural((24,), **kw))
-    batch = spec.batch(train.obs, train.act)
-    spec = spec.standardized(batch)
-    d = spec.design(batch)
+    d = spec.design(spec.batch(train.obs, train.act))
 
     params = jax.jit(lambda k: kmeans_init(spec, d, k))(jax.random.key(args.seed))
-    trans = {k: v for k, v in params.items() if k.startswith("trans")}
-    state = EMState(params, spec.transitions.init_opt(trans), np.array(-np.inf),
-                    np.array(False), np.array(False), np.array(False), np.array(10**9))
+    state = init_state(spec, params, jax.random.key(args.seed + 1), 10**9)
     step = jax.jit(lambda s: em_step(spec, d, 0.0, s))
     t0 = time.perf_counter()
     compiled = step.lower(state).compile()
@@ -56,7 +52,8 @@ def main():
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
         hist.append(float(obj))
-    fit = hp.FitResult(spec=spec, params=state.params, history=np.array(hist))
+    fit = hp.FitResult(spec=spec, params=state.params, history=np.array(hist),
+                       input_stats=d.input_stats)
     T = test.obs.shape[1]
     ll = fit.log_likelihood(test.obs, test.act).sum() / (test.obs.shape[0] * T)
     ll_train = fit.log_likelihood(train.obs, train.act).sum() / (10 * T)

@@ -255,11 +255,10 @@ class Recurrent:
         flat_in = inputs.reshape(-1, P)
         M = flat_in.shape[0]
         B = M if self.batch_size is None else min(self.batch_size, M)
-        key, k_shuffle = jax.random.split(opt_state.key)
+        key, k_batches = jax.random.split(opt_state.key)
         real = jnp.sum(out_of, -1) > 0  # padded transitions carry no posterior mass
         num_real = jnp.maximum(jnp.sum(real), 1)
-        # a uniform shuffle of the real transitions, padded ones sorted behind them
-        order = jnp.argsort(jnp.where(real, jax.random.uniform(k_shuffle, (M,)), 2.0))
+        batches = minibatches(k_batches, real, self.num_steps, B)
 
         def objective(p, idx=None):
             prior = log_density(lambda: self.sample(K, P), (), {}, p)[0]
@@ -275,7 +274,7 @@ class Recurrent:
 
         def step(carry, s):
             p, st = carry
-            idx = None if B == M else order[(s * B + jnp.arange(B)) % num_real]
+            idx = None if B == M else batches[s]
             updates, st = opt.update(grad(p, idx), st, p)
             updates = jax.tree.map(lambda u: opt_state.step_scale * u, updates)
             return (optax.apply_updates(p, updates), st), None
@@ -290,6 +289,16 @@ class Recurrent:
                           0.5 * opt_state.step_scale)
         return jax.tree.map(keep, new, params), RecurrentOptState(
             jax.tree.map(keep, new_adam, opt_state.adam), scale, key)
+
+
+def minibatches(key, real, num_batches: int, size: int):
+    """``(num_batches, size)`` indices into ``real (M,)`` (bool): consecutive slices of one
+    uniform shuffle of the True entries, cycling when they run out; False entries (padding)
+    are never drawn."""
+    M = real.shape[0]
+    order = jnp.argsort(jnp.where(real, jax.random.uniform(key, (M,)), 2.0))  # real ones first
+    count = jnp.maximum(jnp.sum(real), 1)
+    return order[(jnp.arange(num_batches * size) % count).reshape(num_batches, size)]
 
 
 def _is_int(v, low: int) -> bool:

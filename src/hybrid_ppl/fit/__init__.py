@@ -108,12 +108,12 @@ def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int =
     if len(shapes) != 1:
         raise ValueError(f"datasets: all datasets must have the same shapes, got {sorted(shapes)}")
     design = compiled_design(spec)
-    d = jax.tree.map(lambda *x: jnp.stack(x), *[design(b) for b in batches])
+    d = jax.tree.map(lambda *x: np.stack(x), *[design(b) for b in batches])  # host-side
     runs = run_em_many(spec, d, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol,
                        chunk=chunk, progress=progress)
     return [FitResult(spec=spec, params=r.params, history=r.history, method="em",
                       converged=r.converged, seconds=r.seconds, objectives=r.objectives,
-                      input_stats=Standardization(*(x[i] for x in d.input_stats)))
+                      input_stats=Standardization(*(np.asarray(x[i]) for x in d.input_stats)))
             for i, r in enumerate(runs)]
 
 

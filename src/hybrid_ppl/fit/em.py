@@ -184,9 +184,18 @@ def _kmeans(spec: RARHMM, many: bool):
     return jax.jit(_batched(lambda k, d: kmeans_init(spec, d, k), many))
 
 
+def finish(spec: RARHMM, state: EMState, d: Design):
+    """``(params, objective, diverged)`` of a finished run: the final estimate and its
+    objective, or, where that objective is not finite, the last estimate whose objective was."""
+    final = e_step(spec, state.params, d)[1]
+    ok = jnp.isfinite(final)
+    params = jax.tree.map(lambda new, old: jnp.where(ok, new, old), state.params, state.prev)
+    return params, jnp.where(ok, final, state.objective), state.diverged | ~ok
+
+
 @functools.lru_cache(maxsize=64)
-def _final_objective(spec: RARHMM, many: bool):
-    return jax.jit(_batched(lambda p, d: e_step(spec, p, d)[1], many))
+def _finish(spec: RARHMM, many: bool):
+    return jax.jit(_batched(lambda s, d: finish(spec, s, d), many))
 
 
 class EMFit(NamedTuple):
@@ -219,17 +228,17 @@ def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10
     S = d.obs.shape[0] if many else 1
     lead = (S, restarts) if many else (restarts,)
     # the same restart keys for every dataset: each fit equals fit_em on its dataset alone
-    keys = jnp.broadcast_to(jax.random.split(jax.random.key(seed), restarts), lead)
+    keys = _restart_keys(seed, restarts, S if many else None)
     if init_params is None:
         params = _kmeans(spec, many)(keys, d)
     else:
         params = jax.tree.map(
             lambda x: jnp.broadcast_to(jnp.asarray(x), lead + jnp.shape(x)), init_params
         )
-    opt_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys.reshape(-1)).reshape(lead)
-    state = _init_states(spec, many)(params, opt_keys, num_iters)
+    state = _init_states(spec, many)(params, _restart_keys(seed + 1, restarts, S if many else None),
+                                     num_iters)
     run_chunk = _chunk_runner(spec, int(chunk), many)
-    tol = jnp.asarray(tol, float)
+    tol = np.float64(tol)
     history = []
     t0 = time.perf_counter()
     bar = tqdm(total=num_iters, desc="EM", disable=not progress, leave=False)
@@ -250,14 +259,9 @@ def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10
     history = np.concatenate(history, 0)[:num_iters]  # (iters, S, R)
     seconds = time.perf_counter() - t0
 
-    # objective of the final parameters (after the last M-step); where it is not finite, the
-    # last estimate whose objective was
-    final = _final_objective(spec, many)(state.params, d)
-    ok = jnp.isfinite(final)
-    params = jax.tree.map(lambda new, old: jnp.where(_expand(ok, new), new, old),
-                          state.params, state.prev)
-    final = np.asarray(jnp.where(ok, final, state.objective)).reshape(S, restarts)
-    diverged = np.asarray(state.diverged | ~ok).reshape(S, restarts)
+    params, final, diverged = _finish(spec, many)(state, d)
+    final = np.asarray(final).reshape(S, restarts)
+    diverged = np.asarray(diverged).reshape(S, restarts)
     converged = np.asarray(state.converged).reshape(S, restarts)
     if np.any(np.all(~np.isfinite(final), -1)):
         raise FloatingPointError(
@@ -286,6 +290,7 @@ def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10
     return fits
 
 
-def _expand(mask, x):
-    """``mask`` (lead) broadcast against ``x`` (lead + event)."""
-    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+def _restart_keys(seed: int, restarts: int, datasets: int | None):
+    """(R,) keys, or (S, R) with the same R keys for every dataset."""
+    keys = jax.random.split(jax.random.key(seed), restarts)
+    return keys if datasets is None else jnp.stack([keys] * datasets)

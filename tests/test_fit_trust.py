@@ -1,0 +1,261 @@
+"""Trustworthy fits: regressions for the defects found in review, compilation counts, float64
+everywhere, and a clear ValueError for every bad input a new user ran into."""
+
+import contextlib
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.monitoring
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hybrid_ppl as hp
+from hybrid_ppl.components import GaussianRegression, Linear, Neural, Stationary
+from hybrid_ppl.components.transitions import TransitionStats, minibatches
+from hybrid_ppl.fit.em import e_step, em_step, init_state
+
+_COMPILE = "/jax/core/compile/backend_compile_duration"
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Counts XLA compilations inside the block: ``with count_compiles() as n: ...; n[0]``."""
+    n = [0]
+
+    def listen(event, duration, **kw):
+        if event == _COMPILE:
+            n[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield n
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def _toy(N=4, T=40, D=2, U=1, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = np.cumsum(rng.normal(scale=0.1, size=(N, T, D)), 1)
+    act = rng.uniform(-1, 1, size=(N, T, U))
+    return obs, act
+
+
+SPEC = hp.RARHMM(2, 2, 1, transitions=Neural((8,), batch_size=32, num_steps=3))
+
+
+# ---- compilations ------------------------------------------------------------------------------
+def test_refit_on_new_data_of_the_same_shape_compiles_nothing():
+    SPEC.fit(*_toy(seed=1), num_iters=12, progress=False).log_likelihood(*_toy(seed=4))
+    with count_compiles() as n:
+        fit = SPEC.fit(*_toy(seed=2), num_iters=17, tol=1e-5, progress=False)  # new budget too
+        fit.log_likelihood(*_toy(seed=3))
+    assert n[0] == 0
+    assert len(fit.history) <= 18
+
+
+def test_many_datasets_compile_once_not_per_dataset():
+    """The splits of a study share one compiled program: compilations do not grow with the
+    number of datasets, and a new set of the same shapes compiles nothing."""
+    hp.fit_em_many(SPEC, [_toy(seed=9)] * 2, num_iters=3, progress=False)  # shape-free warm-up
+    counts = []
+    for S in (3, 5):
+        with count_compiles() as n:
+            hp.fit_em_many(SPEC, [_toy(seed=10 + s) for s in range(S)], num_iters=3,
+                           progress=False)
+        counts.append(n[0])
+    assert counts[0] == counts[1] > 0, counts
+    with count_compiles() as n:
+        fits = hp.fit_em_many(SPEC, [_toy(seed=20 + s) for s in range(5)], num_iters=4,
+                              progress=False)
+    assert n[0] == 0 and len(fits) == 5
+
+
+def test_many_datasets_equal_separate_fits():
+    """fit_em_many is fit_em on each dataset alone (own standardisation, same seeds)."""
+    sets = [_toy(seed=30 + s) for s in range(2)]
+    many = hp.fit_em_many(SPEC, sets, num_iters=5, restarts=2, tol=0.0, progress=False)
+    for (obs, act), m in zip(sets, many, strict=True):
+        alone = SPEC.fit(obs, act, num_iters=5, restarts=2, tol=0.0, progress=False)
+        np.testing.assert_allclose(m.history, alone.history, rtol=1e-9)
+        np.testing.assert_allclose(m.input_stats.loc, alone.input_stats.loc, rtol=1e-12)
+
+
+# ---- defect 1: mini-batches ----------------------------------------------------------------------
+def test_minibatches_reshuffle_and_skip_padding():
+    real = jnp.asarray(np.arange(50) % 5 != 4)  # every fifth slot is padding
+    a = np.asarray(minibatches(jax.random.key(0), real, 3, 8))
+    b = np.asarray(minibatches(jax.random.key(1), real, 3, 8))
+    assert a.shape == (3, 8) and np.all(np.asarray(real)[a]) and np.all(np.asarray(real)[b])
+    assert len(set(a.ravel())) == 24  # one shuffle, no repeats before it runs out
+    assert not np.array_equal(a, b)
+    # cycling through all real entries when the batches outnumber them
+    c = np.asarray(minibatches(jax.random.key(2), real, 6, 10))
+    assert set(c.ravel()) == set(np.flatnonzero(np.asarray(real)))
+
+
+def test_transition_m_step_draws_new_batches_every_iteration():
+    spec = SPEC
+    d = spec.design(spec.batch(*_toy()))
+    params = hp.fit.kmeans_init(spec, d, jax.random.key(0))
+    state = init_state(spec, params, jax.random.key(5), 10)
+    keys = []
+    for _ in range(3):
+        keys.append(np.asarray(jax.random.key_data(state.opt_state.key)))
+        state, _ = em_step(spec, d, 0.0, state)
+    assert not np.array_equal(keys[0], keys[1]) and not np.array_equal(keys[1], keys[2])
+
+
+# ---- defect 5: divergence keeps the last finite estimate -------------------------------------------
+def test_divergence_falls_back_to_the_last_finite_estimate():
+    spec = SPEC
+    d = spec.design(spec.batch(*_toy()))
+    state = init_state(spec, hp.fit.kmeans_init(spec, d, jax.random.key(0)), jax.random.key(1), 10)
+    state, _ = em_step(spec, d, 0.0, state)
+    good, good_obj = state.prev, float(e_step(spec, state.prev, d)[1])
+    poisoned = dict(state.params, dyn_cov=state.params["dyn_cov"] * jnp.nan)
+    state, obj = em_step(spec, d, 0.0, state._replace(params=poisoned))
+    assert not np.isfinite(float(obj)) and bool(state.done) and bool(state.diverged)
+    for k in good:
+        np.testing.assert_array_equal(np.asarray(state.params[k]), np.asarray(good[k]))
+    assert float(state.objective) == pytest.approx(good_obj, rel=1e-12)
+
+
+# ---- defect 6: the guard backs off -------------------------------------------------------------------
+def test_rejected_transition_steps_shrink_the_step_size_until_one_is_accepted():
+    tr = Linear(learning_rate=50.0, num_steps=5, batch_size=None)  # far too large a step
+    K, P, T = 3, 3, 60
+    rng = np.random.default_rng(0)
+    inputs = jnp.asarray(rng.normal(size=(1, T, P)))
+    xi = rng.dirichlet(np.ones(K * K), size=(1, T)).reshape(1, T, K, K)
+    stats = TransitionStats(jnp.asarray(xi.sum((0, 1))), jnp.asarray(xi.sum(-2)),
+                            jnp.asarray(xi.sum(-1)))
+    params = tr.init(jax.random.key(0), K, P)
+    opt = tr.init_opt(params, jax.random.key(1))
+    m_step = jax.jit(tr.m_step)
+    scales, changed = [], []
+    for _ in range(25):
+        new, opt = m_step(params, opt, stats, inputs)
+        scales.append(float(opt.step_scale))
+        changed.append(not np.array_equal(np.asarray(new["trans_logits"]),
+                                          np.asarray(params["trans_logits"])))
+        params = new
+    assert scales[0] == 0.5  # the first, oversized steps were rejected ...
+    assert any(changed)  # ... and after backing off, steps are accepted
+
+
+# ---- defect 7: empty states with concentration 1 -----------------------------------------------------
+def test_stationary_rows_without_mass_are_uniform():
+    tr = Stationary(concentration=1.0)
+    total = jnp.asarray([[3.0, 1.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 2.0]])
+    new, _ = tr.m_step({}, (), TransitionStats(total, None, None), None)
+    P = np.asarray(new["trans_probs"])
+    assert np.all(np.isfinite(P))
+    np.testing.assert_allclose(P[1], 1 / 3)
+    np.testing.assert_allclose(P.sum(-1), 1.0)
+
+
+# ---- defect 3: init keeps the caller's spec ------------------------------------------------------------
+def test_warm_start_keeps_the_callers_spec_and_checks_structure():
+    obs, act = _toy()
+    first = hp.ARHMM(2, 2, 1).fit(obs, act, num_iters=3, progress=False)
+    other = hp.ARHMM(2, 2, 1, transitions=hp.components.Sticky(50.0),
+                     dynamics=hp.AutoRegressive(prior=GaussianRegression(noise_scale=1e-2)))
+    more = other.fit(obs, act, num_iters=3, init=first, progress=False)
+    assert more.spec == other
+    with pytest.raises(ValueError, match="init"):
+        hp.ARHMM(3, 2, 1).fit(obs, act, num_iters=3, init=first, progress=False)
+
+
+# ---- priors EM cannot maximise in closed form --------------------------------------------------------
+def test_a_prior_the_conjugate_m_step_ignores_is_refused():
+    class Laplace(GaussianRegression):
+        def sample(self, prefix, num_states, out_dim, in_dim):
+            return super().sample(prefix, num_states, out_dim, in_dim)
+
+    spec = hp.ARHMM(2, 2, 1, dynamics=hp.AutoRegressive(prior=Laplace()))
+    with pytest.raises(ValueError, match="dynamics.prior: Laplace overrides sample"):
+        spec.fit(*_toy(), num_iters=2, progress=False)
+    assert spec.fit(*_toy(), method="map", num_steps=2, progress=False).method == "map"
+
+
+# ---- bad input ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda o, a: hp.RARHMM(50, 2, 1).fit(o[:1, :20], a[:1, :20], progress=False),
+         "num_states"),
+        (lambda o, a: SPEC.fit(o, a, num_iters=2.5, progress=False), "num_iters"),
+        (lambda o, a: SPEC.fit(o, a, restarts=0, progress=False), "restarts"),
+        (lambda o, a: SPEC.fit(o, a, tol=-1.0, progress=False), "tol"),
+        (lambda o, a: hp.RARHMM(True, 2, 1), "num_states"),
+        (lambda o, a: Neural(hidden=24), "hidden"),
+        (lambda o, a: Neural(activation="banana"), "activation"),
+        (lambda o, a: SPEC.fit(o, a, lengths=np.full(4, 30.0), progress=False), "lengths"),
+        (lambda o, a: hp.fit_em_many(SPEC, [], progress=False), "datasets"),
+    ],
+)
+def test_bad_input_is_a_value_error_naming_the_argument(call, match):
+    with pytest.raises(ValueError, match=match):
+        call(*_toy())
+
+
+@pytest.fixture(scope="module")
+def small_fit():
+    obs, act = _toy()
+    return hp.ARHMM(2, 2, 1).fit(obs, act, num_iters=3, progress=False), obs, act
+
+
+def test_forecast_arguments_are_checked(small_fit):
+    fit, obs, act = small_fit
+    with pytest.raises(ValueError, match="horizons"):
+        fit.nmse(obs, act, horizons=[2.7])
+    with pytest.raises(ValueError, match="horizon"):
+        fit.forecast(obs, act, horizon=40)  # no target left in 40-step sequences
+    const = np.ones_like(obs)
+    with pytest.raises(ValueError, match="obs\\[0\\]: the forecast targets .* constant"):
+        fit.nmse(const, act, horizons=[1])
+
+
+def test_a_dataset_is_accepted_as_data():
+    data = hp.envs.random_rollouts("pendulum", seed=0, num_rollouts=2, num_steps=30,
+                                   observation="joint")
+    spec = hp.ARHMM(2, 2, 1)
+    fit = spec.fit(data, num_iters=2, progress=False)
+    np.testing.assert_array_equal(fit.log_likelihood(data),
+                                  fit.log_likelihood(data.obs, data.act))
+
+
+# ---- float64 -----------------------------------------------------------------------------------------
+def test_no_public_path_runs_in_float32(tmp_path, small_fit):
+    """In a process without x64, every public entry point refuses, saying how to enable it."""
+    small_fit[0].save(tmp_path / "fit.npz")
+    script = textwrap.dedent(f"""
+        import numpy as np, pytest, hybrid_ppl as hp
+        obs = np.cumsum(np.random.default_rng(0).normal(size=(2, 20, 2)), 1)
+        act = np.zeros((2, 20, 1))
+        spec = hp.ARHMM(2, 2, 1)
+        calls = [lambda: spec.fit(obs, act, num_iters=2, progress=False),
+                 lambda: spec.fit(obs, act, method="nuts", num_warmup=2, num_samples=2),
+                 lambda: spec.fit(obs, act, method="map", num_steps=2),
+                 lambda: hp.fit_em_many(spec, [(obs, act)], num_iters=2),
+                 lambda: hp.FitResult.load({str(tmp_path / "fit.npz")!r}),
+                 lambda: hp.envs.random_rollouts("pendulum", seed=0, num_rollouts=1)]
+        for call in calls:
+            with pytest.raises(RuntimeError, match="enable_x64"):
+                call()
+        print("ok", len(calls))
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env={"JAX_ENABLE_X64": "0", "PATH": "/usr/bin:/bin"}, timeout=300)
+    assert out.returncode == 0 and "ok 6" in out.stdout, out.stderr[-2000:]
+
+
+def test_loaded_fits_are_float64(tmp_path, small_fit):
+    fit = small_fit[0]
+    fit.save(tmp_path / "fit.npz")
+    back = hp.FitResult.load(tmp_path / "fit.npz")
+    assert all(np.asarray(v).dtype == np.float64 for v in back.params.values())
+    assert back.log_likelihood(*small_fit[1:]).dtype == np.float64
