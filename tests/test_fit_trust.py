@@ -46,7 +46,7 @@ def _toy(N=4, T=40, D=2, U=1, seed=0):
 SPEC = hp.RARHMM(2, 2, 1, transitions=Neural((8,), batch_size=32, num_steps=3))
 
 
-# ---- compilations ------------------------------------------------------------------------------
+# ---- compilations
 def test_refit_on_new_data_of_the_same_shape_compiles_nothing():
     SPEC.fit(*_toy(seed=1), num_iters=12, progress=False).log_likelihood(*_toy(seed=4))
     with count_compiles() as n:
@@ -108,7 +108,7 @@ def test_transition_m_step_draws_new_batches_every_iteration():
     assert not np.array_equal(keys[0], keys[1]) and not np.array_equal(keys[1], keys[2])
 
 
-# ---- defect 5: divergence keeps the last finite estimate -------------------------------------------
+# ---- defect 5: divergence keeps the last finite estimate
 def test_divergence_falls_back_to_the_last_finite_estimate():
     spec = SPEC
     d = spec.design(spec.batch(*_toy()))
@@ -123,7 +123,7 @@ def test_divergence_falls_back_to_the_last_finite_estimate():
     assert float(state.objective) == pytest.approx(good_obj, rel=1e-12)
 
 
-# ---- defect 6: the guard backs off -------------------------------------------------------------------
+# ---- defect 6: the guard backs off
 def test_rejected_transition_steps_shrink_the_step_size_until_one_is_accepted():
     tr = Linear(learning_rate=50.0, num_steps=5, batch_size=None)  # far too large a step
     K, P, T = 3, 3, 60
@@ -146,7 +146,7 @@ def test_rejected_transition_steps_shrink_the_step_size_until_one_is_accepted():
     assert any(changed)  # ... and after backing off, steps are accepted
 
 
-# ---- defect 7: empty states with concentration 1 -----------------------------------------------------
+# ---- defect 7: empty states with concentration 1
 def test_stationary_rows_without_mass_are_uniform():
     tr = Stationary(concentration=1.0)
     total = jnp.asarray([[3.0, 1.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 2.0]])
@@ -157,7 +157,7 @@ def test_stationary_rows_without_mass_are_uniform():
     np.testing.assert_allclose(P.sum(-1), 1.0)
 
 
-# ---- defect 3: init keeps the caller's spec ------------------------------------------------------------
+# ---- defect 3: init keeps the caller's spec
 def test_warm_start_keeps_the_callers_spec_and_checks_structure():
     obs, act = _toy()
     first = hp.ARHMM(2, 2, 1).fit(obs, act, num_iters=3, progress=False)
@@ -169,7 +169,7 @@ def test_warm_start_keeps_the_callers_spec_and_checks_structure():
         hp.ARHMM(3, 2, 1).fit(obs, act, num_iters=3, init=first, progress=False)
 
 
-# ---- priors EM cannot maximise in closed form --------------------------------------------------------
+# ---- priors EM cannot maximise in closed form
 def test_a_prior_the_conjugate_m_step_ignores_is_refused():
     class Laplace(GaussianRegression):
         def sample(self, prefix, num_states, out_dim, in_dim):
@@ -181,7 +181,7 @@ def test_a_prior_the_conjugate_m_step_ignores_is_refused():
     assert spec.fit(*_toy(), method="map", num_steps=2, progress=False).method == "map"
 
 
-# ---- bad input ---------------------------------------------------------------------------------------
+# ---- bad input
 @pytest.mark.parametrize(
     "call, match",
     [
@@ -228,7 +228,7 @@ def test_a_dataset_is_accepted_as_data():
                                   fit.log_likelihood(data.obs, data.act))
 
 
-# ---- float64 -----------------------------------------------------------------------------------------
+# ---- float64
 def test_no_public_path_runs_in_float32(tmp_path, small_fit):
     """In a process without x64, every public entry point refuses, saying how to enable it."""
     small_fit[0].save(tmp_path / "fit.npz")
