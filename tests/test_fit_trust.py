@@ -2,6 +2,7 @@
 everywhere, and a clear ValueError for every bad input a new user ran into."""
 
 import contextlib
+import logging
 import subprocess
 import sys
 import textwrap
@@ -22,17 +23,30 @@ _COMPILE = "/jax/core/compile/backend_compile_duration"
 
 @contextlib.contextmanager
 def count_compiles():
-    """Counts XLA compilations inside the block: ``with count_compiles() as n: ...; n[0]``."""
-    n = [0]
+    """XLA compilations inside the block: ``with count_compiles() as n: ...``; ``n["backend"]``
+    counts backend compilations, ``n["programs"]`` the names of the jitted functions JAX traced
+    and lowered for compilation (from ``jax_log_compiles``)."""
+    n = {"backend": 0, "programs": []}
 
     def listen(event, duration, **kw):
         if event == _COMPILE:
-            n[0] += 1
+            n["backend"] += 1
 
+    class Names(logging.Handler):
+        def emit(self, record):
+            msg = record.getMessage()
+            if msg.startswith("Compiling "):
+                n["programs"].append(msg.split()[1])
+
+    handler, logger = Names(), logging.getLogger("jax")
     jax.monitoring.register_event_duration_secs_listener(listen)
+    logger.addHandler(handler)
+    jax.config.update("jax_log_compiles", True)
     try:
         yield n
     finally:
+        jax.config.update("jax_log_compiles", False)
+        logger.removeHandler(handler)
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
@@ -52,25 +66,27 @@ def test_refit_on_new_data_of_the_same_shape_compiles_nothing():
     with count_compiles() as n:
         fit = SPEC.fit(*_toy(seed=2), num_iters=17, tol=1e-5, progress=False)  # new budget too
         fit.log_likelihood(*_toy(seed=3))
-    assert n[0] == 0
+    assert n["backend"] == 0 and n["programs"] == []
     assert len(fit.history) <= 18
 
 
 def test_many_datasets_compile_once_not_per_dataset():
-    """The splits of a study share one compiled program: compilations do not grow with the
-    number of datasets, and a new set of the same shapes compiles nothing."""
+    """The splits of a study share one compiled program: the EM program is compiled once for
+    all of them, the programs compiled do not depend on the number of datasets, and a new set of
+    the same shapes compiles nothing."""
     hp.fit_em_many(SPEC, [_toy(seed=9)] * 2, num_iters=3, progress=False)  # shape-free warm-up
-    counts = []
-    for S in (3, 5):
+    programs = []
+    for S in (3, 24):
         with count_compiles() as n:
             hp.fit_em_many(SPEC, [_toy(seed=10 + s) for s in range(S)], num_iters=3,
                            progress=False)
-        counts.append(n[0])
-    assert counts[0] == counts[1] > 0, counts
+        programs.append(sorted(n["programs"]))
+        assert n["programs"].count("jit(run)") == 1  # the EM iterations: one program
+    assert programs[0] == programs[1]
     with count_compiles() as n:
-        fits = hp.fit_em_many(SPEC, [_toy(seed=20 + s) for s in range(5)], num_iters=4,
+        fits = hp.fit_em_many(SPEC, [_toy(seed=40 + s) for s in range(24)], num_iters=4,
                               progress=False)
-    assert n[0] == 0 and len(fits) == 5
+    assert n["backend"] == 0 and n["programs"] == [] and len(fits) == 24
 
 
 def test_many_datasets_equal_separate_fits():
@@ -172,8 +188,8 @@ def test_warm_start_keeps_the_callers_spec_and_checks_structure():
 # ---- priors EM cannot maximise in closed form
 def test_a_prior_the_conjugate_m_step_ignores_is_refused():
     class Laplace(GaussianRegression):
-        def sample(self, prefix, num_states, out_dim, in_dim):
-            return super().sample(prefix, num_states, out_dim, in_dim)
+        def sample(self, prefix, num_states, out_dim, in_dim, noise_level=None):
+            return super().sample(prefix, num_states, out_dim, in_dim, noise_level)
 
     spec = hp.ARHMM(2, 2, 1, dynamics=hp.AutoRegressive(prior=Laplace()))
     with pytest.raises(ValueError, match="dynamics.prior: Laplace overrides sample"):
@@ -259,3 +275,22 @@ def test_loaded_fits_are_float64(tmp_path, small_fit):
     back = hp.FitResult.load(tmp_path / "fit.npz")
     assert all(np.asarray(v).dtype == np.float64 for v in back.params.values())
     assert back.log_likelihood(*small_fit[1:]).dtype == np.float64
+
+
+# ---- the relative noise prior
+def test_noise_level_recovers_the_process_noise_and_bounds_collapse():
+    """The data statistic of the default dynamics prior: the pendulum's 1e-4 and the ball's
+    1e-16 process noise from exploration data, through the angle wraps and the bounces."""
+    for name, obs, truth, kw in [("pendulum", "joint", 1e-4, {}),
+                                 ("ball", "joint", 1e-16, {"num_steps": 150})]:
+        data = hp.envs.random_rollouts(name, seed=0, num_rollouts=10, observation=obs, **kw)
+        spec = hp.ARHMM(2, 2, 1)
+        d = spec.design(spec.batch(data))
+        assert truth / 1.3 < float(d.noise_level) < truth * 1.3, (name, float(d.noise_level))
+    # a regime with no data keeps a covariance of ~ 23 noise levels / (F + 2 D + 25)
+    prior = spec.dynamics.prior
+    w = jnp.zeros(d.dyn_X.shape[:2] + (2,)).at[..., 0].set(d.dyn_mask)
+    cov = np.asarray(prior.m_step("dyn", w, d.dyn_X, d.obs, d.noise_level)["dyn_cov"])
+    F, D = d.dyn_X.shape[-1], 2
+    np.testing.assert_allclose(np.diag(cov[1]), 23 * float(d.noise_level) / (F + 2 * D + 25),
+                               rtol=1e-10)

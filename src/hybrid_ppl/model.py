@@ -30,6 +30,7 @@ from numpyro.infer.util import log_density
 
 from . import inference
 from .components import AutoRegressive, InitialState, LinearFeedback, Neural, Stationary
+from .components.dynamics import noise_level
 from .components.transitions import TransitionStats
 from .data import Batch, Standardization, as_batch, standardization
 
@@ -39,9 +40,11 @@ class Design(NamedTuple):
 
     ``obs (N,T,D)``, ``act (N,T,U)``, ``lengths (N,)``, ``init_mask``/``dyn_mask``/``ctrl_mask``
     ``(N,T)``, ``dyn_X (N,T,F)``, ``trans_in (N,T-1,D+U)`` (the *standardised* ``[x_t, u_t]``
-    that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, and ``input_stats`` the
+    that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, ``input_stats`` the
     :class:`~hybrid_ppl.data.Standardization` used for ``trans_in`` (rollouts standardise their
-    own inputs with it). All of it is data: a Design is a traced argument of compiled programs.
+    own inputs with it) and ``noise_level ()`` (the data's process-noise level, which a relative
+    dynamics noise prior is scaled by; :func:`~hybrid_ppl.components.dynamics.noise_level`).
+    All of it is data: a Design is a traced argument of compiled programs.
     """
 
     obs: jax.Array
@@ -54,6 +57,7 @@ class Design(NamedTuple):
     ctrl_mask: jax.Array
     ctrl_X: jax.Array
     input_stats: Standardization
+    noise_level: jax.Array
 
 
 @dataclass(frozen=True)
@@ -111,12 +115,13 @@ class RARHMM:
             ctrl_mask = valid & (t >= self.controls.lags)
         else:
             ctrl_X, ctrl_mask = jnp.zeros(obs.shape[:2] + (0,)), jnp.zeros_like(valid)
+        dyn_X, dyn_mask = self.dynamics.design(obs, act), valid & (t >= L)
         return Design(
             obs=obs, act=act, lengths=lengths,
-            init_mask=valid & (t < L), dyn_mask=valid & (t >= L),
-            dyn_X=self.dynamics.design(obs, act),
+            init_mask=valid & (t < L), dyn_mask=dyn_mask, dyn_X=dyn_X,
             trans_in=stats(jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)),
             ctrl_mask=ctrl_mask, ctrl_X=ctrl_X, input_stats=stats,
+            noise_level=noise_level(dyn_X, obs, dyn_mask),
         )
 
     # ---- the model -------------------------------------------------------------------------
@@ -124,11 +129,12 @@ class RARHMM:
     def _in_dim(self) -> int:
         return self.obs_dim + self.act_dim
 
-    def sample_params(self) -> dict:
-        """All parameter sites with their priors; returns ``{site: value}``."""
+    def sample_params(self, noise_level=None) -> dict:
+        """All parameter sites with their priors; returns ``{site: value}``. ``noise_level``:
+        the data statistic a relative noise prior needs (``Design.noise_level``)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         params = {**self.initial.sample(K, D), **self.transitions.sample(K, self._in_dim),
-                  **self.dynamics.sample(K, D, U)}
+                  **self.dynamics.sample(K, D, U, noise_level)}
         if self.controls is not None:
             params.update(self.controls.sample(K, D, U))
         return params
@@ -153,26 +159,26 @@ class RARHMM:
         N, T = obs.shape[:2]
         act = jnp.zeros((N, T, 0)) if act is None else jnp.asarray(act)
         lengths = jnp.full((N,), T) if lengths is None else jnp.asarray(lengths)
-        params = self.sample_params()
         d = self.design(Batch(obs, act, lengths), input_stats)
+        params = self.sample_params(d.noise_level)
         log_pi0, log_trans, log_lik = self.potentials(params, d)
         with numpyro.plate("sequences", N):
             numpyro.factor("chain", _log_marginal(log_pi0, log_trans, log_lik, lengths))
 
-    def log_prior(self, params: dict):
+    def log_prior(self, params: dict, noise_level=None):
         """log p(theta): the parameter sites of :meth:`model` alone."""
-        return log_density(self.sample_params, (), {}, params)[0]
+        return log_density(self.sample_params, (noise_level,), {}, params)[0]
 
     def log_joint(self, params: dict, d: Design):
         """Per-sequence ``log p(x, u | theta)`` (N,) -- the chain factor of :meth:`model`."""
         return _log_marginal(*self.potentials(params, d), d.lengths)
 
     # ---- EM pieces -------------------------------------------------------------------------
-    def init_params(self, key) -> dict:
+    def init_params(self, key, noise_level=1.0) -> dict:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         params = {**self.initial.init(K, D), **self.transitions.init(key, K, self._in_dim),
-                  **self.dynamics.init(K, D, U)}
+                  **self.dynamics.init(K, D, U, noise_level)}
         if self.controls is not None:
             params.update(self.controls.init(K, D, U))
         return params
@@ -187,7 +193,8 @@ class RARHMM:
         L = self.dynamics.lags
         w_init = (smoothed * d.init_mask[..., None])[:, :L]
         new.update(self.initial.m_step(smoothed[:, 0], w_init, d.obs[:, :L]))
-        new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs))
+        new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs,
+                                        d.noise_level))
         if self.controls is not None:
             new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act))
         trans = {k: v for k, v in params.items() if k.startswith("trans")}

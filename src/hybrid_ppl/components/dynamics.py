@@ -23,11 +23,15 @@ _PREFIX = "dyn"
 
 @dataclass(frozen=True)
 class AutoRegressive:
-    """Args: lags (>= 1); affine (include c); prior (see :class:`GaussianRegression`)."""
+    """Args: lags (>= 1); affine (include c); prior (see :class:`GaussianRegression`; the
+    default is informative but relative to the data: 23 pseudo-observations at the noise level
+    :func:`noise_level` finds, so a regime cannot collapse onto a few points)."""
 
     lags: int = 1
     affine: bool = True
-    prior: GaussianRegression = field(default_factory=GaussianRegression)
+    prior: GaussianRegression = field(
+        default_factory=lambda: GaussianRegression(noise_scale=None, noise_dof=24.0)
+    )
 
     def __post_init__(self):
         if not (isinstance(self.lags, int) and self.lags >= 1):
@@ -53,12 +57,13 @@ class AutoRegressive:
         X = self.features(hist, jnp.roll(act, 1, axis=1))
         return jnp.where((jnp.arange(T) >= L)[None, :, None], X, 0.0)
 
-    def sample(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
+    def sample(self, num_states: int, obs_dim: int, act_dim: int, noise_level=None) -> dict:
         F = self.num_features(obs_dim, act_dim)
-        return self.prior.sample(_PREFIX, num_states, obs_dim, F)
+        return self.prior.sample(_PREFIX, num_states, obs_dim, F, noise_level)
 
-    def init(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
-        return self.prior.init(_PREFIX, num_states, obs_dim, self.num_features(obs_dim, act_dim))
+    def init(self, num_states: int, obs_dim: int, act_dim: int, noise_level=None) -> dict:
+        F = self.num_features(obs_dim, act_dim)
+        return self.prior.init(_PREFIX, num_states, obs_dim, F, noise_level)
 
     def mean(self, params: dict, X):
         """Per-state predicted mean: X (..., F) -> (..., K, D)."""
@@ -71,8 +76,8 @@ class AutoRegressive:
         """(..., K) log N(x_t | W_k X_t, Lambda_k)."""
         return self.prior.log_lik(params, _PREFIX, X, obs)
 
-    def m_step(self, weights, X, obs) -> dict:
-        return self.prior.m_step(_PREFIX, weights, X, obs)
+    def m_step(self, weights, X, obs, noise_level=None) -> dict:
+        return self.prior.m_step(_PREFIX, weights, X, obs, noise_level)
 
     def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
         """Named blocks: ``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)``."""
@@ -82,3 +87,34 @@ class AutoRegressive:
         B = W[..., L * D : L * D + act_dim]
         c = W[..., -1] if self.affine else jnp.zeros((K, D))
         return {"A": A, "B": B, "c": c}
+
+
+def noise_level(X, obs, mask, rounds: int = 2):
+    """Process-noise level of data, without knowing it: the smallest per-coordinate residual
+    variance of ONE least-squares fit ``x_t ~ X_t`` pooled over the valid steps, refitted
+    ``rounds`` times without the steps whose residual exceeds 3 robust SDs (1.4826 MAD) on any
+    coordinate (angle wraps, bounces, clip events). ``X (N,T,F)``, ``obs (N,T,D)``,
+    ``mask (N,T)`` -> a scalar. Jittable.
+
+    Measured (benchmarks/README.md): recovers 1e-4 on the pendulum and cart-pole and 1e-16 on
+    the bouncing ball from exploration data; the untrimmed residual would be 0.17 (pendulum
+    joint: the wraps) or 4.1 (ball: the bounces)."""
+    F, D = X.shape[-1], obs.shape[-1]
+    X, Y = X.reshape(-1, F), obs.reshape(-1, D)
+    keep = mask.reshape(-1)
+
+    def residual(keep):
+        w = keep.astype(X.dtype)[:, None]
+        A = (X * w).T @ X
+        A = A + 1e-12 * (jnp.trace(A) / F + 1.0) * jnp.eye(F)  # constant input columns
+        return Y - X @ jnp.linalg.solve(A, (X * w).T @ Y)
+
+    for _ in range(rounds):
+        r = jnp.where(keep[:, None], residual(keep), jnp.nan)
+        sd = 1.4826 * jnp.nanmedian(jnp.abs(r - jnp.nanmedian(r, 0)), 0)
+        keep = keep & jnp.all(jnp.abs(r) <= 3.0 * sd, -1)
+    r = residual(keep)
+    w = keep.astype(X.dtype)[:, None]
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    var = jnp.sum(w * (r - jnp.sum(w * r, 0) / n) ** 2, 0) / n
+    return jnp.maximum(jnp.min(var), 1e-30)

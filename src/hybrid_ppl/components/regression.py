@@ -35,13 +35,17 @@ class GaussianRegression:
 
     Args:
         weight_precision: prior precision of the weights relative to the noise (ridge strength).
-        noise_scale: psi, the prior scale of the noise covariance (psi I).
+        noise_scale: psi, the prior scale of the noise covariance (psi I); ``None`` makes it
+            relative to the data: ``psi = (noise_dof - 1) * noise_level``, i.e. about
+            ``noise_dof - 1`` pseudo-observations at the noise level the data show (a data
+            statistic passed to ``sample``/``m_step``/``init``, see
+            :func:`~hybrid_ppl.components.dynamics.noise_level`).
         noise_dof: prior degrees of freedom added to D (IW) or twice the InvGamma shape (diag).
         noise: "full" covariance or "diag"onal variances.
     """
 
     weight_precision: float = 1e-6
-    noise_scale: float = 1e-8
+    noise_scale: float | None = 1e-8
     noise_dof: float = 2.0
     noise: Literal["full", "diag"] = "full"
 
@@ -50,11 +54,26 @@ class GaussianRegression:
             raise ValueError(f"noise: expected 'full' or 'diag', got {self.noise!r}")
         for name in ("weight_precision", "noise_scale", "noise_dof"):
             value = getattr(self, name)
+            if value is None and name == "noise_scale":
+                if not self.noise_dof > 1:
+                    raise ValueError("noise_dof: a relative noise prior (noise_scale=None) "
+                                     f"needs noise_dof > 1, got {self.noise_dof}")
+                continue
             if not (value > 0 and jnp.isfinite(value)):
                 raise ValueError(f"{name}: expected a positive finite number, got {value}")
 
+    def psi(self, noise_level=None):
+        """The prior scale of the noise: ``noise_scale``, or relative to ``noise_level``."""
+        if self.noise_scale is not None:
+            return self.noise_scale
+        if noise_level is None:
+            raise ValueError("noise_level: a relative noise prior (noise_scale=None) needs the "
+                             "data's noise level")
+        return (self.noise_dof - 1.0) * noise_level
+
     # ---- NumPyro sites ------------------------------------------------------------------
-    def sample(self, prefix: str, num_states: int, out_dim: int, in_dim: int) -> dict:
+    def sample(self, prefix: str, num_states: int, out_dim: int, in_dim: int,
+               noise_level=None) -> dict:
         """Sample sites ``{prefix}_cov`` (K, D, D) or ``{prefix}_var`` (K, D), ``{prefix}_weights``
         (K, D, F). Returns the values keyed by site name."""
         K, D, F = num_states, out_dim, in_dim
@@ -62,7 +81,7 @@ class GaussianRegression:
         if self.noise == "full":
             cov = numpyro.sample(
                 f"{prefix}_cov",
-                dist.InverseWishart(D + self.noise_dof, self.noise_scale * jnp.eye(D))
+                dist.InverseWishart(D + self.noise_dof, self.psi(noise_level) * jnp.eye(D))
                 .expand([K]).to_event(1),
             )
             row_tril = jnp.linalg.cholesky(cov)
@@ -70,7 +89,7 @@ class GaussianRegression:
         else:
             var = numpyro.sample(
                 f"{prefix}_var",
-                dist.InverseGamma(self.noise_dof / 2, self.noise_scale / 2)
+                dist.InverseGamma(self.noise_dof / 2, self.psi(noise_level) / 2)
                 .expand([K, D]).to_event(2),
             )
             row_tril = jnp.sqrt(var)[..., None] * jnp.eye(D)
@@ -107,10 +126,11 @@ class GaussianRegression:
         return -0.5 * (D * _LOG_2PI + logdet + quad)
 
     # ---- closed-form M-step ---------------------------------------------------------------
-    def m_step(self, prefix: str, weights, X, y) -> dict:
+    def m_step(self, prefix: str, weights, X, y, noise_level=None) -> dict:
         """Joint MAP of (W, Sigma) per state from responsibilities ``weights (..., K)`` over
         data ``X (..., F)``, ``y (..., D)`` (weights are zero where a step does not apply)."""
         F, D = X.shape[-1], y.shape[-1]
+        psi = self.psi(noise_level)
         lead = "".join(chr(ord("a") + i) for i in range(X.ndim - 1))
         n = jnp.einsum(f"{lead}k->k", weights)
         Sxx = jnp.einsum(f"{lead}k,{lead}f,{lead}g->kfg", weights, X, X)
@@ -122,20 +142,22 @@ class GaussianRegression:
         resid = 0.5 * (resid + jnp.swapaxes(resid, -1, -2))
         if self.noise == "full":
             nu = D + self.noise_dof
-            cov = (self.noise_scale * jnp.eye(D) + resid) / (n + F + nu + D + 1)[:, None, None]
+            cov = (psi * jnp.eye(D) + resid) / (n + F + nu + D + 1)[:, None, None]
             return {f"{prefix}_weights": W, f"{prefix}_cov": cov}
-        a, b = self.noise_dof / 2, self.noise_scale / 2
+        a, b = self.noise_dof / 2, psi / 2
         var = (2 * b + jnp.diagonal(resid, axis1=-2, axis2=-1)) / (n + F + 2 * a + 2)[:, None]
         return {f"{prefix}_weights": W, f"{prefix}_var": var}
 
-    def init(self, prefix: str, num_states: int, out_dim: int, in_dim: int) -> dict:
+    def init(self, prefix: str, num_states: int, out_dim: int, in_dim: int,
+             noise_level=None) -> dict:
         """Prior-mode parameters (used before data is seen)."""
         K, D, F = num_states, out_dim, in_dim
+        psi = self.psi(noise_level)
         W = jnp.zeros((K, D, F))
         if self.noise == "full":
             nu = D + self.noise_dof
-            cov = jnp.broadcast_to(self.noise_scale * jnp.eye(D) / (F + nu + D + 1), (K, D, D))
+            cov = jnp.broadcast_to(psi * jnp.eye(D) / (F + nu + D + 1), (K, D, D))
             return {f"{prefix}_weights": W, f"{prefix}_cov": cov}
         a = self.noise_dof / 2
-        var = jnp.full((K, D), self.noise_scale / (F + 2 * a + 2))
+        var = jnp.full((K, D), psi / (F + 2 * a + 2))
         return {f"{prefix}_weights": W, f"{prefix}_var": var}

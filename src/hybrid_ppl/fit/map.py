@@ -20,7 +20,7 @@ from ..model import RARHMM, Design
 
 def site_transforms(spec: RARHMM, params: dict) -> dict:
     """``{site: transform}`` from unconstrained reals to each sample site's support."""
-    tr = handlers.trace(handlers.substitute(spec.sample_params, data=params)).get_trace()
+    tr = handlers.trace(handlers.substitute(spec.sample_params, data=params)).get_trace(1.0)
     return {k: biject_to(s["fn"].support) for k, s in tr.items() if s["type"] == "sample"}
 
 
