@@ -101,15 +101,16 @@ def test_many_datasets_equal_separate_fits():
 
 # ---- defect 1: mini-batches ----------------------------------------------------------------------
 def test_minibatches_reshuffle_and_skip_padding():
-    real = jnp.asarray(np.arange(50) % 5 != 4)  # every fifth slot is padding
-    a = np.asarray(minibatches(jax.random.key(0), real, 3, 8))
-    b = np.asarray(minibatches(jax.random.key(1), real, 3, 8))
-    assert a.shape == (3, 8) and np.all(np.asarray(real)[a]) and np.all(np.asarray(real)[b])
-    assert len(set(a.ravel())) == 24  # one shuffle, no repeats before it runs out
+    real = np.arange(50) % 5 != 4  # every fifth slot is padding
+    a = np.asarray(minibatches(jax.random.key(0), jnp.asarray(real), 3, 8))
+    b = np.asarray(minibatches(jax.random.key(1), jnp.asarray(real), 3, 8))
+    assert a.shape == (3, 8) and np.all(real[a]) and np.all(real[b])
     assert not np.array_equal(a, b)
-    # cycling through all real entries when the batches outnumber them
-    c = np.asarray(minibatches(jax.random.key(2), real, 6, 10))
-    assert set(c.ravel()) == set(np.flatnonzero(np.asarray(real)))
+    # uniform over the real entries: every one drawn, none favoured
+    many = np.asarray(minibatches(jax.random.key(2), jnp.asarray(real), 100, 40)).ravel()
+    counts = np.bincount(many, minlength=50)
+    assert np.all(counts[~real] == 0) and np.all(counts[real] > 0)
+    assert counts[real].std() / counts[real].mean() < 0.25  # multinomial: ~ 1/sqrt(100)
 
 
 def test_transition_m_step_draws_new_batches_every_iteration():

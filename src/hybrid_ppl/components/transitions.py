@@ -247,8 +247,8 @@ class Recurrent:
 
     def m_step(self, params, opt_state: RecurrentOptState, stats: TransitionStats, inputs):
         """``num_steps`` Adam steps on sum_t sum_ij pairwise * log_trans + log prior: full batch,
-        or mini-batches of ``batch_size`` transitions from a fresh shuffle of the non-padded
-        ones (the data term rescaled to their number). The result is kept only if it does not
+        or mini-batches of ``batch_size`` transitions drawn afresh from the non-padded ones
+        (the data term rescaled to their number). The result is kept only if it does not
         lower the full objective; otherwise the step size halves for the next M-step."""
         K, P = stats.total.shape[-1], inputs.shape[-1]
         into, out_of = stats.into.reshape(-1, K), stats.out_of.reshape(-1, K)
@@ -292,13 +292,13 @@ class Recurrent:
 
 
 def minibatches(key, real, num_batches: int, size: int):
-    """``(num_batches, size)`` indices into ``real (M,)`` (bool): consecutive slices of one
-    uniform shuffle of the True entries, cycling when they run out; False entries (padding)
-    are never drawn."""
+    """``(num_batches, size)`` indices drawn uniformly (with replacement) from the True entries
+    of ``real (M,)``; False entries (padding) are never drawn. (A shuffle by ``argsort`` was
+    measured at ~1.8 ms per EM iteration on 2 CPU cores, most of the iteration.)"""
     M = real.shape[0]
-    order = jnp.argsort(jnp.where(real, jax.random.uniform(key, (M,)), 2.0))  # real ones first
     count = jnp.maximum(jnp.sum(real), 1)
-    return order[(jnp.arange(num_batches * size) % count).reshape(num_batches, size)]
+    where = jnp.nonzero(real, size=M, fill_value=0)[0]  # the real entries first
+    return where[jax.random.randint(key, (num_batches, size), 0, count)]
 
 
 def _is_int(v, low: int) -> bool:
