@@ -292,13 +292,29 @@ class Recurrent:
 
 
 def minibatches(key, real, num_batches: int, size: int):
-    """``(num_batches, size)`` indices drawn uniformly (with replacement) from the True entries
-    of ``real (M,)``; False entries (padding) are never drawn. (A shuffle by ``argsort`` was
-    measured at ~1.8 ms per EM iteration on 2 CPU cores, most of the iteration.)"""
+    """``(num_batches, size)`` indices into the True entries of ``real (M,)`` (padding is never
+    drawn): consecutive slices of a random stride permutation ``(a + k p) mod n`` of the ``n``
+    real entries, with a random offset ``a`` and a random prime ``p > M`` (so coprime with
+    ``n``): every real entry once per ``n`` draws, in a new order each call. (A shuffle by
+    ``argsort`` cost ~1.8 ms per EM iteration on 2 CPU cores, most of the iteration.)"""
     M = real.shape[0]
-    count = jnp.maximum(jnp.sum(real), 1)
+    n = jnp.maximum(jnp.sum(real), 1)
     where = jnp.nonzero(real, size=M, fill_value=0)[0]  # the real entries first
-    return where[jax.random.randint(key, (num_batches, size), 0, count)]
+    primes = jnp.asarray(_primes_above(M, 16))
+    k_offset, k_prime = jax.random.split(key)
+    a = jax.random.randint(k_offset, (), 0, n)
+    p = jax.random.choice(k_prime, primes) % n
+    k = jnp.arange(num_batches * size)
+    return where[(a + k * p) % n].reshape(num_batches, size)
+
+
+def _primes_above(m: int, count: int) -> list[int]:
+    out, c = [], max(m + 1, 2)
+    while len(out) < count:
+        if all(c % q for q in range(2, int(c**0.5) + 1)):
+            out.append(c)
+        c += 1
+    return out
 
 
 def _is_int(v, low: int) -> bool:
