@@ -101,9 +101,9 @@ def kmeans_minsize(spec, d, key, num_iters=25, min_frac=None, floor=0.0, feats="
     hard = jnp.concatenate([hard[:, :1], hard], 1)
     hard = hard * (jnp.arange(T)[None, :] < d.lengths[:, None])[..., None]
     pairwise = hard[:, :-1, :, None] * hard[:, 1:, None, :]
-    template = spec.init_params(k_trans)
+    template = spec.init_params(k_trans, d.noise_level)
     opt_state = spec.transitions.init_opt(
-        {k: v for k, v in template.items() if k.startswith("trans")})
+        {k: v for k, v in template.items() if k.startswith("trans")}, k_trans)
     params, _ = spec.m_step(template, opt_state, d, hard, pairwise)
     return params
 
