@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hybrid_ppl import inference as inf
+from hybrid_ppl.inference import hmm
 
 SHAPES = [(2, 4), (3, 5)]  # (K, T): few distinct shapes, JAX compiles dominate
 SEEDS = [0, 1, 2]
@@ -251,6 +252,36 @@ def test_public_functions_work_inside_jit_and_vmap():
     np.testing.assert_allclose(jitted.smoothed, ref.smoothed, atol=1e-14)
     vm = jax.vmap(inf.smoother)(lp, lt, ll, None, jnp.asarray(lengths))
     np.testing.assert_allclose(vm.log_marginal, ref.log_marginal, atol=1e-12)
+
+
+def test_chunked_batch_equals_one_piece(monkeypatch):
+    """The large-batch path (``lax.map`` over chunks, then a remainder piece) == one piece."""
+    lp, lt, ll, lengths = ragged_batch(lengths=(6, 3, 1, 5, 2, 6, 4), seed=16)  # N = 7, prime
+    N, T, K = ll.shape
+    mask = np.ones((N, T), bool)
+    mask[[1, 6], [1, 2]] = False  # missing steps in a chunk and in the remainder piece
+
+    def kernels(*a):
+        return [
+            hmm.filter_batch_kernel(*a),
+            hmm.smoother_batch_kernel(*a),
+            hmm.smoother_batch_kernel(*a, sum_pairwise=True),
+        ]
+
+    def run():  # a fresh jit each time: the chunk size is chosen at trace time
+        return jax.jit(lambda *a: kernels(*a))(lp, lt, ll, lengths, mask)
+
+    assert hmm._chunk_size(N, T, K) is None
+    whole = run()
+    monkeypatch.setattr(hmm, "CHUNK_BYTES", 3 * 8 * (T - 1) * K * K)  # 3 sequences a chunk
+    assert hmm._chunk_size(N, T, K) == 3  # 2 chunks in the map, then a remainder of 1
+    calls, chunked_map = [], hmm._map_chunks
+    monkeypatch.setattr(hmm, "_map_chunks", lambda *a: calls.append(1) or chunked_map(*a))
+    chunked = run()
+    assert len(calls) == 3
+    for one, parts in zip(whole, chunked, strict=True):
+        for name, x, y in zip(one._fields, one, parts, strict=True):
+            np.testing.assert_allclose(y, x, rtol=0, atol=1e-10, err_msg=name)
 
 
 # ------------------------------------------------------------------------------ gradients

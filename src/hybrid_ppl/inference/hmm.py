@@ -12,39 +12,50 @@ Notation for one sequence (``K`` states, ``T`` steps):
   marginal is that of the truncated sequence, smoothed / pairwise marginals are exactly 0 there,
   ``log_filtered`` is ``-inf`` there and Viterbi / sampled paths are ``-1`` there.
 
-Algorithm (scaled forward-backward). Each step's likelihood is shifted by its max,
-``phi[t] = exp(log_lik[t] - m[t])``, and ``A = exp(log_trans)`` is taken once, vectorised, before
-the scans. Forward: ``u_0 = pi0 * phi_0``, ``u_t = (alpha_{t-1} @ A_{t-1}) * phi_t``,
-``c_t = sum(u_t)``, ``alpha_t = u_t / c_t = p(z_t | y_{0:t})`` and
-``log p(y_{0:T-1}) = sum_t (log c_t + m_t)``. Backward: ``beta_{T-1} = 1/K``,
-``beta_t ∝ A_t @ (phi_{t+1} * beta_{t+1})`` normalised to sum 1 at every step (so it neither
-under- nor overflows). Then ``smoothed_t ∝ alpha_t * beta_t`` and
-``pairwise_t[i, j] ∝ alpha_t[i] A_t[i, j] phi_{t+1}[j] beta_{t+1}[j]``, each normalised, computed
-vectorised after the scans. This equals the log-space recursion exactly (up to rounding): every
-quantity in the scans is a normalised probability vector (the one limit of probability space: a
-filtered probability below ~1e-308 relative to the step's total becomes exactly 0, i.e. -inf in
-``log_filtered``). Viterbi runs in log space (max-plus), and sampling draws backwards from
-``alpha_t[i] A_t[i, z_{t+1}]``. Gradients of ``log_marginal`` are reverse-mode autodiff through
-the scaled forward scan; ``d log p(y) / d log_lik = smoothed`` and ``d / d log_trans = pairwise``.
+Algorithm (log-space forward, probability-space backward over smoothed marginals). The step
+matrices ``B_t[i, j] = log_trans_t[i, j] + log_lik_{t+1}[j]`` are formed once, vectorised.
+Forward, in log space: ``pred_{t+1}[j] = logsumexp_i (la_t[i] + B_t[i, j])``, each column shifted
+by its own max, then ``la_{t+1} = pred_{t+1} - mu_{t+1}`` with ``mu = max_j pred`` (so
+``log p(y_{0:t}, z_t) = la_t + sum_{s <= t} mu_s``, ``log_filtered_t = la_t - logsumexp(la_t)``,
+``log p(y) = sum_t mu_t + logsumexp(la_{T-1})``). Every term of a column is exponentiated
+relative to that column's largest term, so nothing that matters at 1e-16 relative precision can
+underflow: the filter is exact for any contrast (transitions or filtered probabilities far below
+1e-308, log-likelihoods of -1e4). Backward, in probability space: the forward step's normalised
+exponentials are the conditionals ``C_t[i, j] = p(z_t = i | z_{t+1} = j, y_{0:t})``; the smoothed
+marginals follow from ``smoothed_{T-1} = filtered_{T-1}``, ``smoothed_t = C_t @ smoothed_{t+1}``,
+and ``pairwise_t[i, j] = C_t[i, j] smoothed_{t+1}[j]``. That is exact too: these are absolute
+probabilities and each ``C_t`` is column-stochastic, so an underflow loses less than 1e-308 of a
+distribution that sums to 1 and no error grows. Viterbi runs in log space (max-plus) and sampling
+draws backwards from ``la_t[i] + log_trans_t[i, z_{t+1}]``. Gradients of ``log_marginal`` are
+reverse-mode autodiff through the log-space forward scan (max shifts are constants, ``log 0`` is
+guarded so impossible states get zero rather than NaN gradients); ``d log p(y) / d log_lik =
+smoothed`` and ``d / d log_trans = pairwise``.
+
+Why not the scaled probability-space forward-backward (``alpha_t ∝ (alpha_{t-1} @
+exp(log_trans)) * exp(log_lik_t - max)``, used here before): it is not exact. ``exp(log_trans)``
+is 0 below ~1e-308 (log-prob -745), so when every path that explains the data crosses such a
+transition (a near-deterministic model, e.g. a bouncing ball with 1e-16 process noise) it gives
+``log_marginal = -inf`` and all-zero marginals. Worse, a filtered probability below ~1e-308 is
+dropped although later data can make it dominant: the result is finite and wrong (-1200 instead
+of -800 in tests/test_inference_underflow.py). Rescaling the combined matrix ``M_t = exp(B_t -
+max B_t)`` fixes the first case but not the second, since ``alpha_t[i] * M_t[i, j]`` still
+underflows with ``alpha_t[i]``; only log space for the forward recursion is exact.
 
 Padded steps and missing observations may hold anything in ``log_lik`` / ``log_trans`` (NaN
-included: the outputs are unaffected). With NaN or inf padding, the gradient w.r.t. those padded
-``log_trans`` entries themselves is NaN (it is 0 for finite padding); nothing else is affected.
+included: the outputs, and the gradients, are unaffected; gradients w.r.t. padded entries are 0).
 If an observed step has every state at ``-inf`` (rejected by the value checks, possible only
 under ``jit``) ``log_marginal`` is ``-inf``.
 
-Performance notes (measured on the 2-core CPU, see benchmarks/README.md): probability space
-with per-step rescaling instead of ``logsumexp`` in the scan; ``exp(log_trans)`` once,
-vectorised, outside the scans; matrix-vector products written as broadcast-multiply-sum (fused
-by XLA; faster than ``dot`` at K <= 10); the batch is native (each scan step works on ``(N, K)``
-arrays) and time-varying transitions stay batch-major, sliced per step with a dynamic slice
-(2x faster at N*T = 1e5 than ``vmap`` over ``lax.scan``, which transposes ``(N, T-1, K, K)``
-and, with ``unroll``, copies it again); pairwise marginals are one vectorised pass after the
-scans; ``unroll`` 1..8 was within noise, 4 is kept. Large batches run as a ``lax.map`` over
-chunks of sequences whose ``(n, T-1, K, K)`` working set is ~4 MiB (``CHUNK_BYTES``; static
-choice from the shapes), which keeps the cost per step flat from N*T = 1e5 to 1e6 (1.7-2.5x
-faster there); small batches (the EM's 10 x 250) are one piece, unchanged. The single-sequence
-functions run the batched kernel on a batch of one.
+Performance notes (measured on the 2-core CPU, see benchmarks/README.md). Inside the kernels
+arrays are time-major, state-major and batch-minor (``(T-1, K, K, N)`` step matrices fed to the
+scans as ``xs``, reductions over states on major axes). In the forward step ``exp`` and ``log``
+run on flat, materialised copies (``_flat``): XLA's CPU backend vectorises them only along a long
+minor axis, ~4x cheaper per element than on ``(K, K, N)`` blocks. The forward scan emits ``C_t``,
+so the smoother needs no second ``exp`` pass; the backward scan is a plain multiply-sum. ``unroll``
+1 is fastest (2 to 8 were 5-20 % slower). Large batches run as a ``lax.map`` over chunks of
+sequences whose ``(n, T-1, K, K)`` working set is ~4 MiB (``CHUNK_BYTES``; static choice from the
+shapes), which keeps the cost per step flat from N*T = 1e5 to 1e6; small batches (the EM's
+10 x 250) are one piece. The single-sequence functions run the batched kernel on a batch of one.
 """
 
 from __future__ import annotations
@@ -58,7 +69,7 @@ from jax import lax
 
 from .validation import check_batch, check_sequence
 
-UNROLL = 4  # lax.scan unroll, measured fastest on the 2-core CPU (benchmarks/README.md)
+UNROLL = 1  # lax.scan unroll, measured fastest on the 2-core CPU (benchmarks/README.md)
 
 
 class FilterResult(NamedTuple):
@@ -103,86 +114,129 @@ def _neutral_padding(log_trans, valid):
     return jnp.where(valid[1:, None, None], log_trans, 0.0)
 
 
-def _scaled_likelihoods(ll):
-    """``ll (T, K)`` -> ``phi (T, K)`` with max 1 per step, ``m (T,)`` the shifts."""
-    m = lax.stop_gradient(jnp.max(ll, axis=-1))
-    m = jnp.where(jnp.isfinite(m), m, 0.0)
-    return jnp.exp(ll - m[:, None]), m
-
-
 def _normalise(x, axes):
     s = jnp.sum(x, axis=axes, keepdims=True)
     return x / jnp.where(s > 0, s, 1.0)
 
 
-def _at(A, t):
-    """``A[:, t]`` for ``A (N, T-1, K, K)`` (a dynamic slice, no transpose), or stationary ``A``."""
-    return A if A.ndim == 2 else lax.dynamic_index_in_dim(A, t, 1, keepdims=False)
+def _shift(x, axis):
+    """``max`` over ``axis`` (keepdims, no gradient), 0 where it is not finite: a safe exp shift."""
+    m = lax.stop_gradient(jnp.max(x, axis=axis, keepdims=True))
+    return jnp.where(jnp.isfinite(m), m, 0.0)
 
 
-def _forward(pi0, A, phi, valid, unroll):
-    """Scaled forward pass over a batch.
+def _flat(f, x):
+    """``f(x)`` (elementwise) on a flat, materialised copy of ``x``. XLA's CPU backend vectorises
+    ``exp`` / ``log`` only along a long minor axis: on ``(K, K, N)`` blocks they cost ~5 ns per
+    element, flat ~1.5 ns (benchmarks/README.md)."""
+    y = lax.optimization_barrier(x.reshape(-1))
+    return lax.optimization_barrier(f(y)).reshape(x.shape)
 
-    ``pi0 (N, K)``, ``A (K, K)`` or ``(N, T-1, K, K)``, ``phi (N, T, K)``, ``valid (N, T)`` or
-    None. Time-varying ``A`` stays batch-major and is sliced per step (measured faster than
-    transposing it to time-major for ``lax.scan``'s ``xs``); at padded steps it is replaced by an
-    all-ones matrix inside the scan body (so padded entries never reach the live recursion).
 
-    Returns ``alpha (N, T, K)`` (filtered probabilities) and ``c (N, T)`` (step normalisers).
+def _safe_log(s):
+    """``log s`` for ``s >= 0``; ``-inf`` at 0 with a zero (not NaN) gradient there."""
+    pos = s > 0
+    return jnp.where(pos, jnp.log(jnp.where(pos, s, 1.0)), -jnp.inf)
+
+
+def _lse(x, axis, flat=False):
+    """``logsumexp`` over one ``axis`` (dropped); ``-inf`` where every entry is, NaN-free grads.
+    ``flat``: exp / log via :func:`_flat` (for the small per-step blocks inside the scans; on
+    whole arrays the fused form is faster)."""
+    m = _shift(x, axis)
+    ex, lg = (partial(_flat, jnp.exp), partial(_flat, _safe_log)) if flat else (jnp.exp, _safe_log)
+    return lg(jnp.sum(ex(x - m), axis=axis)) + jnp.squeeze(m, axis)  # the sum is >= 1 or 0
+
+
+# Inside the kernels arrays are time-major, state-major, batch-minor: ``ll (T, K, N)``,
+# ``la (T, K, N)``, step matrices ``(T-1, K, K, N)``, so that the per-step ``(K, K, N)`` blocks
+# are contiguous ``xs`` slices and every reduction over states is over a major axis.
+
+
+def _prepare_tm(log_lik, mask, lengths):
+    """``valid (N, T)`` or None and ``ll (T, K, N)`` (0 at missing / padded steps)."""
+    valid, ll = _prepare_batch(log_lik, mask, lengths)
+    return valid, jnp.transpose(ll, (1, 2, 0))
+
+
+def _step_matrices(log_trans, ll, valid):
+    """``B[t, i, j, n] = log_trans[n, t, i, j] + ll[t+1, j, n]``, ``(T-1, K, K, N)``, in one
+    vectorised pass; at padded steps (``t+1 >= length``) all 0 (neutral; NaN padding dropped).
+    A stationary ``log_trans (K, K)`` is returned as is (the sum is formed per step instead).
     """
-
-    def normalise(u):
-        c = jnp.sum(u, axis=-1)
-        return u / jnp.where(c > 0, c, 1.0)[:, None], c
-
-    a0, c0 = normalise(pi0 * phi[:, 0])
-    if phi.shape[1] == 1:
-        return a0[:, None], c0[:, None]
-    tv = A.ndim == 4
-    phi_tm = jnp.swapaxes(phi, 0, 1)[1:]  # (T-1, N, K), small
-    v_tm = None if (valid is None or not tv) else jnp.swapaxes(valid, 0, 1)[1:]
-
-    def step(a, x):
-        t, phi_t, v_t = x
-        A_t = _at(A, t)
-        if v_t is not None:
-            A_t = jnp.where(v_t[:, None, None], A_t, 1.0)
-        pred = jnp.sum(a[:, :, None] * A_t, axis=1)  # (N, K): a @ A_t, fused
-        a, c = normalise(pred * phi_t)
-        return a, (a, c)
-
-    T = phi.shape[1]
-    _, (alpha, c) = lax.scan(step, a0, (jnp.arange(T - 1), phi_tm, v_tm), unroll=unroll)
-    alpha = jnp.concatenate([a0[:, None], jnp.swapaxes(alpha, 0, 1)], axis=1)
-    return alpha, jnp.concatenate([c0[:, None], c.T], axis=1)
+    if log_trans.ndim == 2:
+        return log_trans
+    lt = jnp.transpose(log_trans, (1, 2, 3, 0))
+    if valid is not None:
+        lt = jnp.where(valid.T[1:, None, None, :], lt, 0.0)
+    return lt + ll[1:, None]
 
 
-def _backward(A, phi, valid, unroll):
-    """Self-normalised backward pass over a batch. ``A (K, K)`` or ``(N, T-1, K, K)``,
-    ``phi (N, T, K)``, ``valid (N, T)`` or None. Returns ``beta (N, T, K)``, each vector summing
-    to 1, uniform for ``t >= length - 1``.
+def _step_matrix(B, x):
+    """The ``(K, K, N)`` step matrix from a scan slice: ``x`` is ``B_t``, or ``ll_{t+1} (K, N)``
+    for a stationary ``B (K, K)``."""
+    return B[:, :, None] + x[None] if B.ndim == 2 else x
+
+
+def _step_xs(B, ll):
+    """The scans' ``xs``: ``B (T-1, K, K, N)``, or ``ll[1:] (T-1, K, N)`` for a stationary ``B``."""
+    return ll[1:] if B.ndim == 2 else B
+
+
+def _log_forward(log_pi0, B, ll, unroll, conditionals=False):
+    """Log-space forward pass: ``pred_t[j] = logsumexp_i (la_{t-1}[i] + B_{t-1}[i, j])``, shifted
+    per column by its max (exact: nothing underflows that matters at 1e-16).
+
+    ``log_pi0 (K, N)``, ``B`` from :func:`_step_matrices`, ``ll (T, K, N)``. Returns ``la
+    (T, K, N)`` with max 0 per step and the shifts ``mu (T, N)``:
+    ``log p(y_{0:t}, z_t) = la_t + sum_{s <= t} mu_s``. With ``conditionals``, also the step's
+    exponentials ``E (T-1, K, K, N)`` and their column sums ``S (T-1, K, N)``: ``E_t[i, j] / S_t[j]
+    = p(z_t = i | z_{t+1} = j, y_{0:t})`` (``S_t[j] >= 1``, or 0 for an impossible ``z_{t+1} = j``).
     """
-    N, T, K = phi.shape
-    uniform = jnp.full((N, K), 1.0 / K, phi.dtype)
+    u0 = log_pi0 + ll[0]
+    mu0 = _shift(u0, 0)
+    la0 = u0 - mu0
+    if ll.shape[0] == 1:
+        K, N = ll.shape[1:]
+        out = (la0[None], mu0, jnp.zeros((0, K, K, N), ll.dtype), jnp.zeros((0, K, N), ll.dtype))
+        return out if conditionals else out[:2]
+
+    def step(la, x):
+        s = la[:, None, :] + _step_matrix(B, x)  # (K, K, N)
+        m = _shift(s, 0)
+        e = _flat(jnp.exp, s - m)
+        S = jnp.sum(e, axis=0)  # >= 1, or 0 if z_{t+1} = j is impossible
+        pred = _flat(_safe_log, S) + m[0]
+        mu = _shift(pred, 0)
+        la = pred - mu
+        return la, (la, mu[0], e, S) if conditionals else (la, mu[0])
+
+    _, out = lax.scan(step, la0, _step_xs(B, ll), unroll=unroll)
+    la = jnp.concatenate([la0[None], out[0]])
+    mu = jnp.concatenate([mu0, out[1]])
+    return (la, mu, *out[2:]) if conditionals else (la, mu)
+
+
+def _log_backward(B, ll, valid, unroll):
+    """Log-space backward pass: ``lb_t[i] = logsumexp_j (B_t[i, j] + lb_{t+1}[j])``, max-normalised
+    (max 0), ``(T, K, N)``; 0 (uniform) for ``t >= length - 1``. ``valid (N, T)`` or None.
+    """
+    T, K, N = ll.shape
+    zero = jnp.zeros((K, N), ll.dtype)
     if T == 1:
-        return uniform[:, None]
-    phi_tm = jnp.swapaxes(phi, 0, 1)[1:]  # phi_{t+1} for t = 0..T-2
-    # beta_t must be uniform iff t >= length-1 iff not valid[t+1]
-    pad_tm = None if valid is None else ~jnp.swapaxes(valid, 0, 1)[1:]
+        return zero[None]
+    pad = None if valid is None else ~valid.T[1:]  # (T-1, N): t >= length - 1
 
-    def step(b_next, x):
-        t, phi_next, pad_t = x
-        b = jnp.sum(_at(A, t) * (phi_next * b_next)[:, None, :], axis=-1)  # A_t @ v, fused
-        s = jnp.sum(b, axis=-1, keepdims=True)
-        b = b / jnp.where(s > 0, s, 1.0)
+    def step(lb_next, x):
+        bx, pad_t = x
+        lb = _lse(_step_matrix(B, bx) + lb_next[None], 1, flat=True)
+        lb = lb - _shift(lb, 0)
         if pad_t is not None:
-            b = jnp.where(pad_t[:, None], uniform, b)
-        return b, b
+            lb = jnp.where(pad_t[None], zero, lb)
+        return lb, lb
 
-    _, beta = lax.scan(
-        step, uniform, (jnp.arange(T - 1), phi_tm, pad_tm), reverse=True, unroll=unroll
-    )
-    return jnp.concatenate([jnp.swapaxes(beta, 0, 1), uniform[:, None]], axis=1)
+    _, lb = lax.scan(step, zero, (_step_xs(B, ll), pad), reverse=True, unroll=unroll)
+    return jnp.concatenate([lb, zero[None]])
 
 
 def _prepare_batch(log_lik, mask, lengths):
@@ -194,16 +248,25 @@ def _prepare_batch(log_lik, mask, lengths):
     return valid, ll
 
 
-def _scaled_batch(ll):
-    """``ll (N, T, K)`` -> ``phi (N, T, K)`` with max 1 per step and shifts ``m (N, T)``."""
-    m = lax.stop_gradient(jnp.max(ll, axis=-1))
-    m = jnp.where(jnp.isfinite(m), m, 0.0)
-    return jnp.exp(ll - m[..., None]), m
+def _batch_major(x):
+    """``(T, K, N)`` -> ``(N, T, K)``."""
+    return jnp.transpose(x, (2, 0, 1))
 
 
-def _log_marginal(c, m, valid):
-    terms = jnp.log(c) + m
-    return jnp.sum(terms if valid is None else jnp.where(valid, terms, 0.0), axis=-1)
+def _finite_or_zero(x):
+    return jnp.where(jnp.isfinite(x), x, 0.0)
+
+
+def _filter_outputs(la, mu, valid, lengths):
+    """From :func:`_log_forward`'s output: ``log_marginal (N,)``, ``log_filtered (N, T, K)``
+    (masked) and the same, time-major and unmasked, ``(T, K, N)``."""
+    Z = _lse(la, 1)  # (T, N), in [0, log K] unless a step is impossible
+    lf = la - _finite_or_zero(Z)[:, None]
+    log_filtered = _mask_steps(_batch_major(lf), valid, -jnp.inf)
+    if valid is None:
+        return jnp.sum(mu, 0) + Z[-1], log_filtered, lf
+    last = jnp.take_along_axis(Z, (lengths - 1)[None], axis=0)[0]
+    return jnp.sum(jnp.where(valid.T, mu, 0.0), 0) + last, log_filtered, lf
 
 
 def _mask_steps(x, valid, fill):
@@ -265,10 +328,10 @@ def filter_batch_kernel(log_pi0, log_trans, log_lik, lengths=None, mask=None, un
 
 
 def _filter_core(log_pi0, log_trans, log_lik, lengths, mask, unroll):
-    valid, ll = _prepare_batch(log_lik, mask, lengths)
-    phi, m = _scaled_batch(ll)
-    alpha, c = _forward(jnp.exp(log_pi0), jnp.exp(log_trans), phi, valid, unroll)
-    return FilterResult(_log_marginal(c, m, valid), _mask_steps(jnp.log(alpha), valid, -jnp.inf))
+    valid, ll = _prepare_tm(log_lik, mask, lengths)
+    B = _step_matrices(log_trans, ll, valid)
+    la, mu = _log_forward(log_pi0.T, B, ll, unroll)
+    return FilterResult(*_filter_outputs(la, mu, valid, lengths)[:2])
 
 
 def smoother_batch_kernel(
@@ -286,30 +349,76 @@ def smoother_batch_kernel(
 
 
 def _smoother_core(log_pi0, log_trans, log_lik, lengths, mask, sum_pairwise, unroll):
-    valid, ll = _prepare_batch(log_lik, mask, lengths)
-    phi, m = _scaled_batch(ll)
-    A = jnp.exp(log_trans)
-    alpha, c = _forward(jnp.exp(log_pi0), A, phi, valid, unroll)
-    beta = _backward(A, phi, valid, unroll)
-    log_marginal = _log_marginal(c, m, valid)
-    log_filtered = _mask_steps(jnp.log(alpha), valid, -jnp.inf)
-    smoothed = _mask_steps(_normalise(alpha * beta, -1), valid, 0.0)
-    v = (phi * beta)[:, 1:]  # (N, T-1, K)
-    a = alpha[:, :-1]  # (N, T-1, K)
-    pair_valid = None if valid is None else valid[:, 1:]  # t -> t+1 is real iff t+1 < length
-    if sum_pairwise and A.ndim == 2:
-        # sum_t a_t[i] A[i,j] v_t[j] / Z_t with Z_t = a_t @ A @ v_t: no (N, T-1, K, K) array.
-        Z = jnp.sum(a * (v @ A.T), axis=-1)
-        w = 1.0 / jnp.where(Z > 0, Z, 1.0)
-        w = w if pair_valid is None else jnp.where(pair_valid, w, 0.0)
-        pairwise = A * jnp.einsum("nti,ntj->nij", a * w[..., None], v)
+    valid, ll = _prepare_tm(log_lik, mask, lengths)
+    B = _step_matrices(log_trans, ll, valid)
+    stationary_summed = B.ndim == 2 and sum_pairwise
+    la, mu, *ES = _log_forward(log_pi0.T, B, ll, unroll, conditionals=not stationary_summed)
+    log_marginal, log_filtered, lf = _filter_outputs(la, mu, valid, lengths)
+    f = jnp.exp(lf)  # filtered probabilities (T, K, N)
+    last = None if lengths is None else jnp.arange(ll.shape[0])[:, None] == lengths[None] - 1
+    pv = None if valid is None else valid.T[1:, None, None, :]  # t -> t+1 is real
+    if stationary_summed:  # no (T-1, K, K, N) array at all
+        s, pairwise = _backward_summed(la, mu, B, ll, f, last, pv, unroll)
     else:
-        At = A if A.ndim == 4 else A[None, None]
-        pw = _normalise(a[..., :, None] * At * v[..., None, :], (-2, -1))
-        if pair_valid is not None:
-            pw = jnp.where(pair_valid[..., None, None], pw, 0.0)
-        pairwise = jnp.sum(pw, axis=1) if sum_pairwise else pw
+        E, S = ES
+        s = _backward_smooth(E, S, f, last, unroll)
+        pw = E * (s[1:] / jnp.where(S > 0, S, 1.0))[:, None]
+        pw = pw if pv is None else jnp.where(pv, pw, 0.0)
+        pairwise = jnp.sum(pw, 0) if sum_pairwise else jnp.transpose(pw, (3, 0, 1, 2))
+    if sum_pairwise:
+        pairwise = jnp.transpose(pairwise, (2, 0, 1))
+    smoothed = _mask_steps(_batch_major(s), valid, 0.0)
     return Posterior(log_marginal, log_filtered, smoothed, pairwise)
+
+
+def _conditionals(la_t, la_next, mu_next, B_t):
+    """``C[i, j] = p(z_t = i | z_{t+1} = j, y_{0:t}) = exp(la_t[i] + B_t[i, j] - pred[j])``, with
+    ``pred = la_next + mu_next`` the forward step's own ``logsumexp`` over i, so each column sums
+    to 1 (0 for an impossible ``z_{t+1} = j``). ``la_t (K, N)``, ``B_t (K, K, N)``."""
+    pred = _finite_or_zero(la_next + mu_next[None])
+    return _flat(jnp.exp, la_t[:, None] + B_t - pred[None])
+
+
+def _backward_smooth(E, S, f, last, unroll):
+    """Smoothed marginals ``s (T, K, N)`` by ``s_t = C_t @ s_{t+1}`` with ``C_t = E_t / S_t`` (see
+    :func:`_log_forward`), started from the filtered ``f_t`` at ``t = length - 1`` (``last
+    (T, N)``; None: ``t = T-1``); garbage after ``length``.
+
+    Probability space is exact here: every quantity is an absolute probability and each ``C_t``
+    is column-stochastic, so an underflow costs at most ~1e-308 absolute.
+    """
+
+    def step(s_next, x):
+        E_t, S_t, f_t, last_t = x
+        s = jnp.sum(E_t * (s_next / jnp.where(S_t > 0, S_t, 1.0))[None], axis=1)
+        s = s if last_t is None else jnp.where(last_t[None], f_t, s)
+        return s, s
+
+    xs = (E, S, f[:-1], None if last is None else last[:-1])
+    _, s = lax.scan(step, f[-1], xs, reverse=True, unroll=unroll)
+    return jnp.concatenate([s, f[-1:]])
+
+
+def _backward_summed(la, mu, log_trans, ll, f, last, pv, unroll):
+    """:func:`_backward_smooth` for a stationary ``log_trans (K, K)``, with ``C_t`` formed per step
+    and the pairwise marginals summed in the carry: returns ``s (T, K, N)`` and ``(K, K, N)``."""
+    K, N = ll.shape[1:]
+
+    def step(carry, x):
+        s_next, acc = carry
+        la_t, la_n, mu_n, ll_n, f_t, last_t, pv_t = x
+        C = _conditionals(la_t, la_n, mu_n, log_trans[..., None] + ll_n[None])
+        pw = C * s_next[None]
+        s = jnp.sum(pw, axis=1)
+        s = s if last_t is None else jnp.where(last_t[None], f_t, s)
+        acc = acc + (pw if pv_t is None else jnp.where(pv_t, pw, 0.0))
+        return (s, acc), s
+
+    skip = None if last is None else last[:-1]
+    xs = (la[:-1], la[1:], mu[1:], ll[1:], f[:-1], skip, pv)
+    init = (f[-1], jnp.zeros((K, K, N), f.dtype))
+    (_, acc), s = lax.scan(step, init, xs, reverse=True, unroll=unroll)
+    return jnp.concatenate([s, f[-1:]]), acc
 
 
 def _one(batch_kernel, log_pi0, log_trans, log_lik, mask, length, **kw):
@@ -379,9 +488,9 @@ def sample_kernel(key, log_pi0, log_trans, log_lik, mask=None, length=None, num_
         log_trans = jnp.broadcast_to(log_trans, (T - 1, K, K))
     valid, ll = _prepare(log_lik, mask, length)
     log_trans = _neutral_padding(log_trans, valid)
-    phi, _ = _scaled_likelihoods(ll)
-    alpha, _ = _forward(jnp.exp(log_pi0)[None], jnp.exp(log_trans)[None], phi[None], None, UNROLL)
-    log_alpha = jnp.log(alpha[0])
+    ll_tm = ll[:, :, None]  # (T, K, 1)
+    B = _step_matrices(log_trans[None], ll_tm, None)
+    log_alpha = _log_forward(log_pi0[:, None], B, ll_tm, UNROLL)[0][..., 0]  # max 0 per step
 
     def one(key):
         keys = jax.random.split(key, T)
@@ -415,7 +524,7 @@ def _filter_jit(log_pi0, log_trans, log_lik, mask, length):
 
 
 def forward_filter(log_pi0, log_trans, log_lik, mask=None, length=None) -> FilterResult:
-    """Forward filter (scaled, probability space; see module docstring).
+    """Forward filter (log space, exact for any contrast; see module docstring).
 
     Args:
       log_pi0: ``(K,)`` log initial distribution.
@@ -459,14 +568,14 @@ def backward_messages(log_trans, log_lik, mask=None, length=None) -> jax.Array:
 
 @jax.jit
 def _backward_jit(log_trans, log_lik, mask, length):
-    valid, ll = _prepare_batch(
+    valid, ll = _prepare_tm(
         log_lik[None],
         None if mask is None else mask[None],
         None if length is None else length[None],
     )
-    phi, _ = _scaled_batch(ll)
-    lt = log_trans if log_trans.ndim == 2 else log_trans[None]
-    return jnp.log(_backward(jnp.exp(lt), phi, valid, UNROLL)[0])
+    B = _step_matrices(log_trans if log_trans.ndim == 2 else log_trans[None], ll, valid)
+    lb = _log_backward(B, ll, valid, UNROLL)[..., 0]
+    return lb - _lse(lb, -1)[:, None]
 
 
 def viterbi(log_pi0, log_trans, log_lik, mask=None, length=None) -> jax.Array:
