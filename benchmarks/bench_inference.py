@@ -3,13 +3,15 @@
 Time-varying transitions ``(N, T-1, K, K)``, ragged ``lengths`` (all = T), float64, CPU.
 The public batch functions are wrapped in ``jax.jit`` as the EM iteration does (so the host-side
 value checks are skipped); compile time is measured separately from the steady-state time
-(best of several repetitions). Run:
+(best of several repetitions). "E-step" is the smoother with ``sum_pairwise=True``, the call
+the EM makes. Run:
 ``python benchmarks/bench_inference.py [--quick] [--sequential]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import subprocess
 import time
@@ -61,34 +63,36 @@ def main():
     args = ap.parse_args()
     hybrid_ppl.enable_x64()
     sizes = SIZES[:1] if args.quick else SIZES
-    fns = {
-        ("sequential", "filter"): jax.jit(inf.filter_batch),
-        ("sequential", "smoother"): jax.jit(inf.smoother_batch),
-        ("parallel", "filter"): jax.jit(inf.parallel_filter_batch),
-        ("parallel", "smoother"): jax.jit(inf.parallel_smoother_batch),
-    }
+    kinds = ("filter", "smoother", "E-step")
+    fns = {}
+    for method, filt, smooth in (
+        ("sequential", inf.filter_batch, inf.smoother_batch),
+        ("parallel", inf.parallel_filter_batch, inf.parallel_smoother_batch),
+    ):
+        fns[(method, "filter")] = jax.jit(filt)
+        fns[(method, "smoother")] = jax.jit(smooth)
+        fns[(method, "E-step")] = jax.jit(lambda *a, f=smooth: f(*a, sum_pairwise=True))
     print(
         f"# {cpu_model()}, {jax.device_count()} x {jax.devices()[0].platform}, "
-        f"jax {jax.__version__}, float64"
+        f"jax {jax.__version__}, float64, load average {os.getloadavg()[0]:.1f} at start"
     )
-    print(
-        "| method | K | N x T | filter compile s | filter ms | filter ns/step "
-        "| smoother compile s | smoother ms | smoother ns/step |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|")
+    head = " | ".join(f"{k} compile s | {k} ms | {k} ns/step" for k in kinds)
+    print(f"| method | K | N x T | {head} |")
+    print("|---" * (3 + 3 * len(kinds)) + "|")
     for method in ("sequential",) if args.sequential else ("sequential", "parallel"):
         for K in (5, 10):
             for N, T in sizes:
                 if method == "parallel" and N * T / 2 * K**3 * 8 > PARALLEL_MAX_BYTES:
-                    print(f"| {method} | {K} | {N} x {T} | skipped (memory) | | | | | |")
+                    print(f"| {method} | {K} | {N} x {T} | skipped (memory) |" + " |" * 8)
                     continue
                 x = make_inputs(jax.random.key(0), N, T, K)
                 row = [method, str(K), f"{N} x {T}"]
-                for what in ("filter", "smoother"):
+                for what in kinds:
                     c, t = timeit(fns[(method, what)], x)
                     row += [f"{c:.2f}", f"{t * 1e3:.3f}", f"{t / (N * T) * 1e9:.0f}"]
                 print("| " + " | ".join(row) + " |", flush=True)
                 del x
+    print(f"# load average {os.getloadavg()[0]:.1f} at the end")
 
 
 if __name__ == "__main__":
