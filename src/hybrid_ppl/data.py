@@ -13,6 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def is_int(value, low: int) -> bool:
+    """An integer (not a bool) >= ``low``: the check behind every count argument."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
+
+
 class Standardization(NamedTuple):
     """Per-column statistics of the transition inputs ``[x, u]``: ``loc (D+U,)``, ``scale (D+U,)``.
 

@@ -24,7 +24,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import numpyro
 from numpyro.infer.util import log_density
 
@@ -32,7 +31,7 @@ from . import inference
 from .components import AutoRegressive, InitialState, LinearFeedback, Neural, Stationary
 from .components.dynamics import noise_level
 from .components.transitions import TransitionStats
-from .data import Batch, Standardization, as_batch, standardization
+from .data import Batch, Standardization, as_batch, is_int, standardization
 
 
 class Design(NamedTuple):
@@ -86,7 +85,7 @@ class RARHMM:
     def __post_init__(self):
         for name, low in (("num_states", 1), ("obs_dim", 1), ("act_dim", 0)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, np.integer)) and v >= low):
+            if not is_int(v, low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         if self.controls is not None and self.act_dim == 0:
             raise ValueError("controls: a closed-loop model needs act_dim >= 1")

@@ -17,13 +17,13 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import numpyro
 import numpyro.distributions as dist
 import optax
 from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
 
+from ..data import is_int
 from .features import monomials, num_monomials
 
 
@@ -146,18 +146,18 @@ class Recurrent:
     def __post_init__(self):
         if self.kind not in ("linear", "polynomial", "neural"):
             raise ValueError(f"kind: expected linear, polynomial or neural, got {self.kind!r}")
-        if self.kind == "polynomial" and not _is_int(self.degree, 1):
+        if self.kind == "polynomial" and not is_int(self.degree, 1):
             raise ValueError(f"degree: expected an integer >= 1, got {self.degree!r}")
         if self.kind == "neural":
-            if not (isinstance(self.hidden, tuple) and all(_is_int(h, 1) for h in self.hidden)):
+            if not (isinstance(self.hidden, tuple) and all(is_int(h, 1) for h in self.hidden)):
                 raise ValueError(f"hidden: expected a tuple of positive integer widths such as "
                                  f"(24,), got {self.hidden!r}")
             if not callable(getattr(nn, str(self.activation), None)):
                 raise ValueError(f"activation: expected a flax.linen activation name such as "
                                  f"'relu' or 'tanh', got {self.activation!r}")
-        if not _is_int(self.num_steps, 1):
+        if not is_int(self.num_steps, 1):
             raise ValueError(f"num_steps: expected an integer >= 1, got {self.num_steps!r}")
-        if self.batch_size is not None and not _is_int(self.batch_size, 1):
+        if self.batch_size is not None and not is_int(self.batch_size, 1):
             raise ValueError(f"batch_size: expected None or an integer >= 1, got "
                              f"{self.batch_size!r}")
         for name in ("logit_scale", "weight_scale", "learning_rate"):
@@ -315,10 +315,6 @@ def _primes_above(m: int, count: int) -> list[int]:
             out.append(c)
         c += 1
     return out
-
-
-def _is_int(v, low: int) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low
 
 
 def Linear(**kw) -> Recurrent:  # noqa: N802

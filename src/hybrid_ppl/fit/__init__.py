@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import require_x64
-from ..data import Standardization
+from ..data import Standardization, is_int
 from ..model import RARHMM, compiled_design
 from .em import _kmeans, check_m_steps, kmeans_init, run_em, run_em_many
 from .map import run_map
@@ -16,7 +16,7 @@ from .result import FitResult
 
 
 def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not (isinstance(value, (int, np.integer)) and value >= low):
+    if not is_int(value, low):
         raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
     return int(value)
 
@@ -53,7 +53,8 @@ def init_params_of(spec: RARHMM, init) -> tuple[dict | None, Standardization | N
 
 
 def _setup(spec: RARHMM, obs, act, lengths, init):
-    """``(design, init params, input standardisation)`` for a fit of ``spec`` to data."""
+    """``(design, init params)`` for a fit of ``spec`` to data (the design carries the input
+    standardisation: the data's own, or an init FitResult's)."""
     require_x64()
     params, stats = init_params_of(spec, init)
     batch = spec.batch(obs, act, lengths)
@@ -61,8 +62,7 @@ def _setup(spec: RARHMM, obs, act, lengths, init):
     if params is None and spec.num_states > transitions:
         raise ValueError(f"num_states: {spec.num_states} regimes but the data hold only "
                          f"{transitions} transitions")
-    d = compiled_design(spec)(batch, stats)
-    return d, params, d.input_stats
+    return compiled_design(spec)(batch, stats), params
 
 
 def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int = 1,
@@ -81,12 +81,12 @@ def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int =
     """
     _check_budget(num_iters, restarts, seed, tol, chunk)
     check_m_steps(spec)
-    d, init_params, stats = _setup(spec, obs, act, lengths, init)
+    d, init_params = _setup(spec, obs, act, lengths, init)
     r = run_em(spec, d, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol, chunk=chunk,
                init_params=init_params, progress=progress)
     return FitResult(spec=spec, params=r.params, history=r.history, method="em",
                      converged=r.converged, seconds=r.seconds, objectives=r.objectives,
-                     input_stats=stats)
+                     input_stats=d.input_stats)
 
 
 def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int = 1,
@@ -123,13 +123,13 @@ def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0,
     :func:`fit_em`)."""
     _check_int("num_steps", num_steps, 1)
     _check_int("seed", seed, 0)
-    d, params, stats = _setup(spec, obs, act, lengths, init)
+    d, params = _setup(spec, obs, act, lengths, init)
     if params is None:
         params = jax.tree.map(lambda x: x[0], _kmeans(spec, False)(
             jax.random.split(jax.random.key(seed), 1), d))
     params, history, seconds = run_map(spec, d, params, num_steps=num_steps, progress=progress)
     return FitResult(spec=spec, params=params, history=history, method="map", seconds=seconds,
-                     input_stats=stats)
+                     input_stats=d.input_stats)
 
 
 __all__ = ["FitResult", "fit_em", "fit_em_many", "fit_map", "fit_nuts", "init_params_of",

@@ -28,12 +28,12 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init: FitResult | None = None,
     """
     from . import _setup
 
-    d, params, input_stats = _setup(spec, obs, act, lengths, init)
+    d, params = _setup(spec, obs, act, lengths, init)
     strategy = init_to_median if params is None else init_to_value(values=dict(params))
     kernel = NUTS(spec.model, init_strategy=strategy, **nuts_kwargs)
     mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
                 chain_method="vectorized", progress_bar=progress)
-    mcmc.run(jax.random.key(seed), d.obs, d.act, d.lengths, input_stats)
+    mcmc.run(jax.random.key(seed), d.obs, d.act, d.lengths, d.input_stats)
     draws = mcmc.get_samples(group_by_chain=True)
     stats = {k: np.asarray(v) for k, v in mcmc.get_extra_fields(group_by_chain=True).items()}
     log_lik = jax.jit(jax.vmap(jax.vmap(lambda p: spec.log_joint(p, d))))(draws)

@@ -15,7 +15,7 @@ import numpy as np
 from .. import components, inference
 from .. import forecast as _forecast
 from ..config import require_x64
-from ..data import Standardization
+from ..data import Standardization, is_int
 from ..model import RARHMM, compiled_design
 
 _FORMAT = "hybrid_ppl.FitResult/2"
@@ -88,8 +88,7 @@ class FitResult:
     def _forecast(self, d, horizon, mode):
         if mode not in ("mode", "mean"):
             raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
-        if isinstance(horizon, bool) or not (isinstance(horizon, (int, np.integer))
-                                             and horizon >= 1):
+        if not is_int(horizon, 1):
             raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
         first = self.spec.dynamics.lags - 1  # the first start a forecast can condition on
         longest = int(np.max(np.asarray(d.lengths)))
@@ -102,10 +101,7 @@ class FitResult:
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None):
         """Protocol NMSE averaged over sequences: ``{h: value}``."""
         horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
-        if not horizons or not all(
-            isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1
-            for h in horizons
-        ):
+        if not horizons or not all(is_int(h, 1) for h in horizons):
             raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
         horizons = [int(h) for h in horizons]
         d = self._design(obs, act, lengths)
