@@ -1,0 +1,501 @@
+"""Neural-network baselines: an MLP one-step map (:class:`FNN`) and recurrent nets (:class:`RNN`,
+:class:`LSTM`) that read ``[x_t, u_t]`` and predict ``x_{t+1}``.
+
+Training (the same for every family; ``spec.fit_many(datasets, seed)``):
+
+* The last ``heldback`` sequences of each dataset are held back; the others are the training
+  sequences. Inputs ``[x_t, u_t]`` and targets are standardised by their training mean and
+  standard deviation (scale 1 for a constant column, e.g. the ball's zero actions); the
+  statistics are stored in the fit.
+* Adam (cosine-decayed learning rate, global-norm gradient clipping) on the mean squared
+  standardised one-step error. FNN: mini-batches of ``batch_size`` transitions. RNN / LSTM:
+  mini-batches of ``batch_size`` windows of ``window`` consecutive steps at random positions,
+  teacher forced, hidden state zero at the window start.
+* Early stopping: every ``eval_every`` steps the one-step loss on the held-back sequences (RNN /
+  LSTM: whole sequences from a zero state) is computed; the parameters with the best held-back
+  loss so far are kept, and training stops after ``patience`` evaluations without improvement or
+  after ``num_steps`` steps. The fit returns the kept (best) parameters.
+* Every dataset is fitted exactly as it would be alone with the same ``seed`` (same
+  initialisation and mini-batch draws); ``fit_many`` vmaps the whole training loop over the
+  datasets, so one compiled program per (spec, shapes) trains all of them.
+* Targets: ``target="next"`` predicts ``x_{t+1}`` (standardised), ``target="delta"`` the change
+  ``x_{t+1} - x_t``. ``delta`` is better on continuous observations (the trig spaces) but the
+  jump of ``wrap(theta)`` by 2 pi at the bottom of the joint pendulum / cart-pole space turns
+  into huge outlier targets; the defaults were chosen by measurement (see each family).
+
+Forecasts follow :mod:`hybrid_ppl.baselines`: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start
+t, fed the true ``u_t .. u_{t+h-1}``. FNN iterates its one-step map from the true ``x_t``. RNN /
+LSTM run once over the observed sequence (the hidden state after ``(x_0, u_0) .. (x_t, u_t)``
+predicts ``x_{t+1}``), then from every start's (hidden state, prediction) feed their own
+predictions with the true actions, all starts at once.
+
+Training and forecasts run in ``dtype`` (float32 by default: on CPU about twice as fast as float64
+and far more precise than the errors being measured); data and outputs are float64.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import forecast as _forecast
+from ..config import require_x64
+from ..data import is_int
+
+_ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "gelu": nn.gelu, "elu": nn.elu}
+_CELLS = {"simple": nn.SimpleCell, "lstm": nn.OptimizedLSTMCell}
+
+
+# ---- networks ------------------------------------------------------------------------------
+class _MLP(nn.Module):
+    """``layers`` hidden Dense layers of ``width``, then a linear output of ``out``."""
+
+    width: int
+    layers: int
+    out: int
+    activation: str
+    dtype: Any
+
+    @nn.compact
+    def __call__(self, v):
+        act = _ACTIVATIONS[self.activation]
+        for i in range(self.layers):
+            v = act(nn.Dense(self.width, dtype=self.dtype, param_dtype=self.dtype,
+                             name=f"hidden_{i}")(v))
+        return nn.Dense(self.out, dtype=self.dtype, param_dtype=self.dtype, name="out")(v)
+
+
+class _Stacked(nn.Module):
+    """One time step of ``layers`` stacked cells and a linear readout of the top hidden state:
+    ``(carry, v (..., D+U)) -> (carry, y (..., out))``; ``carry`` is a tuple over layers."""
+
+    cell: str
+    width: int
+    layers: int
+    out: int
+    dtype: Any
+
+    @nn.compact
+    def __call__(self, carry, v):
+        new, h = [], v
+        for i in range(self.layers):
+            c, h = _CELLS[self.cell](self.width, dtype=self.dtype, param_dtype=self.dtype,
+                                     name=f"cell_{i}")(carry[i], h)
+            new.append(c)
+        return tuple(new), nn.Dense(self.out, dtype=self.dtype, param_dtype=self.dtype,
+                                    name="readout")(h)
+
+
+def _zero_carry(cell: str, width: int, layers: int, batch: tuple[int, ...], dtype):
+    """The zero hidden state, a tuple over layers (LSTM: ``(c, h)`` each ``(*batch, width)``)."""
+    z = jnp.zeros((*batch, width), dtype)
+    return tuple((z, z) if cell == "lstm" else z for _ in range(layers))
+
+
+# ---- standardisation -----------------------------------------------------------------------
+class _Stats(NamedTuple):
+    """Column statistics: ``loc (C,)``, ``scale (C,)``."""
+
+    loc: jax.Array
+    scale: jax.Array
+
+
+def _stats(v) -> _Stats:
+    """Mean and standard deviation over all leading axes of ``v (..., C)`` (scale 1 where a
+    column is constant)."""
+    v = v.reshape(-1, v.shape[-1])
+    loc, sd = v.mean(0), v.std(0)
+    return _Stats(loc, jnp.where(sd > 1e-6 * (1 + jnp.abs(loc)), sd, 1.0))
+
+
+class _Norm(NamedTuple):
+    """Input statistics of ``[x, u]`` and target statistics."""
+
+    inp: _Stats
+    out: _Stats
+
+
+def _inputs(norm: _Norm, x, u):
+    """Standardised net input ``[x, u] (..., D+U)``."""
+    return (jnp.concatenate([x, u], -1) - norm.inp.loc) / norm.inp.scale
+
+
+def _targets(target: str, obs):
+    """Training targets for steps ``t = 0 .. T-2`` of ``obs (..., T, D)``."""
+    return obs[..., 1:, :] - obs[..., :-1, :] if target == "delta" else obs[..., 1:, :]
+
+
+def _next(target: str, norm: _Norm, x, y):
+    """Next observation from the standardised net output ``y`` at current ``x``."""
+    y = y * norm.out.scale + norm.out.loc
+    return x + y if target == "delta" else y
+
+
+# ---- specs ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Spec:
+    """Sizes and training budget shared by every family (see the module docstring)."""
+
+    width: int
+    layers: int = 2
+    target: str = "delta"
+    num_steps: int = 2000
+    batch_size: int = 256
+    learning_rate: float = 3e-3
+    final_lr_fraction: float = 0.05
+    clip_norm: float = 1.0
+    eval_every: int = 25
+    patience: int = 20
+    heldback: int = 2
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        for name in ("width", "layers", "num_steps", "batch_size", "eval_every", "patience",
+                     "heldback"):
+            if not is_int(getattr(self, name), 1):
+                raise ValueError(f"{name}: expected a positive int, got {getattr(self, name)!r}")
+        for name in ("learning_rate", "clip_norm"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
+        f = self.final_lr_fraction
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 <= f <= 1:
+            raise ValueError(f"final_lr_fraction: expected a number in [0, 1], got {f!r}")
+        if self.target not in ("next", "delta"):
+            raise ValueError(f"target: expected 'next' or 'delta', got {self.target!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype: expected 'float32' or 'float64', got {self.dtype!r}")
+
+    @property
+    def _dtype(self):
+        return jnp.dtype(self.dtype)
+
+    def _optimizer(self):
+        lr = optax.cosine_decay_schedule(self.learning_rate, self.num_steps,
+                                         alpha=self.final_lr_fraction)
+        return optax.chain(optax.clip_by_global_norm(self.clip_norm), optax.adam(lr))
+
+    def fit_many(self, datasets, seed: int = 0) -> list[NeuralFit]:
+        """Fit every dataset of ``datasets`` (a list of ``(obs (N,T,D), act (N,T,U))`` pairs of
+        the same shapes, or Datasets) in one compiled program; returns one fit per dataset."""
+        require_x64()
+        if not is_int(seed, 0):
+            raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
+        obs, act = _check_datasets(datasets)
+        N, T, _ = obs.shape[1:]
+        if N <= self.heldback:
+            raise ValueError(f"datasets: each dataset needs more than heldback={self.heldback} "
+                             f"sequences (training ones besides the held-back), got {N}")
+        if T < 2:
+            raise ValueError(f"datasets: sequences need at least 2 steps, got T={T}")
+        dt = self._dtype
+        keys = jnp.stack([jax.random.key(seed)] * obs.shape[0])
+        params, norm, hist = _fit_vmapped(self, jnp.asarray(obs, dt), jnp.asarray(act, dt), keys)
+        params, norm, hist = jax.device_get((params, norm, hist))
+        return [NeuralFit(self, jax.tree.map(lambda a, i=i: a[i], params),
+                          jax.tree.map(lambda a, i=i: a[i], norm), hist[i], obs.shape[-1],
+                          act.shape[-1]) for i in range(obs.shape[0])]
+
+
+@dataclass(frozen=True)
+class FNN(_Spec):
+    """MLP one-step map ``[x_t, u_t] -> x_{t+1}``: ``layers`` hidden layers of ``width``.
+
+    Defaults chosen by measurement (benchmarks/bench_baselines.py): ``target="delta"``."""
+
+    activation: str = "relu"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation: expected one of {sorted(_ACTIVATIONS)}, "
+                             f"got {self.activation!r}")
+
+    def _module(self, out: int):
+        return _MLP(self.width, self.layers, out, self.activation, self._dtype)
+
+
+@dataclass(frozen=True)
+class _Recurrent(_Spec):
+    """Stacked recurrent cells reading ``[x_t, u_t]``; the top hidden state predicts
+    ``x_{t+1}`` through a linear readout. Trained on windows of ``window`` steps
+    (``min(window, T-1)``)."""
+
+    batch_size: int = 16
+    window: int = 50
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not is_int(self.window, 1):
+            raise ValueError(f"window: expected a positive int, got {self.window!r}")
+
+    _cell = "simple"
+
+    def _module(self, out: int):
+        return _Stacked(self._cell, self.width, self.layers, out, self._dtype)
+
+    def _carry(self, batch: tuple[int, ...]):
+        return _zero_carry(self._cell, self.width, self.layers, batch, self._dtype)
+
+
+@dataclass(frozen=True)
+class RNN(_Recurrent):
+    """Elman RNN (``flax.linen.SimpleCell``, tanh) with ``layers`` stacked cells of ``width``."""
+
+    _cell = "simple"
+
+
+@dataclass(frozen=True)
+class LSTM(_Recurrent):
+    """LSTM (``flax.linen.OptimizedLSTMCell``) with ``layers`` stacked cells of ``width``."""
+
+    _cell = "lstm"
+
+
+# ---- training ------------------------------------------------------------------------------
+def _norm(spec: _Spec, obs, act) -> _Norm:
+    """Statistics of the inputs at steps 0..T-2 and of the targets, from ``obs (N,T,D)``."""
+    v = jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)
+    return _Norm(_stats(v), _stats(_targets(spec.target, obs)))
+
+
+def _fnn_loss(net, norm: _Norm, params, x, u, y):
+    """Mean squared standardised error of transitions ``x, u (B, .) -> y (B, D)`` (raw)."""
+    pred = net.apply(params, _inputs(norm, x, u))
+    return jnp.mean(((y - norm.out.loc) / norm.out.scale - pred) ** 2)
+
+
+def _seq_loss(spec: _Recurrent, net, norm: _Norm, params, obs, act):
+    """Teacher-forced loss over sequences ``obs (B, L+1, D)``, ``act (B, L+1, U)`` from zero
+    state: the hidden state after step t predicts ``x_{t+1}``, t = 0..L-1."""
+    v = jnp.moveaxis(_inputs(norm, obs[:, :-1], act[:, :-1]), 1, 0)  # (L, B, D+U)
+    _, pred = jax.lax.scan(lambda c, vt: net.apply(params, c, vt), spec._carry(obs.shape[:1]), v)
+    y = (_targets(spec.target, obs) - norm.out.loc) / norm.out.scale  # (B, L, D)
+    return jnp.mean((jnp.moveaxis(pred, 0, 1) - y) ** 2)
+
+
+def _fit_one(spec: _Spec, obs, act, key):
+    """Train on one dataset ``obs (N,T,D)``, ``act (N,T,U)``; returns ``(best params, norm,
+    held-back loss per evaluation (R,) NaN after the stop)``."""
+    N, T, D = obs.shape
+    tr_obs, tr_act = obs[: N - spec.heldback], act[: N - spec.heldback]
+    ho_obs, ho_act = obs[N - spec.heldback:], act[N - spec.heldback:]
+    norm = _norm(spec, tr_obs, tr_act)
+    net = spec._module(D)
+    k_init, k_train = jax.random.split(key)
+    if isinstance(spec, FNN):
+        params = net.init(k_init, jnp.zeros((1, D + act.shape[-1]), obs.dtype))
+        x_n, U = tr_obs.shape[0] * (T - 1), act.shape[-1]
+        x, u = tr_obs[:, :-1].reshape(x_n, D), tr_act[:, :-1].reshape(x_n, U)
+        y = _targets(spec.target, tr_obs).reshape(x_n, D)
+        B = min(spec.batch_size, x_n)
+
+        def loss(p, k):
+            i = jax.random.randint(k, (B,), 0, x_n)
+            return _fnn_loss(net, norm, p, x[i], u[i], y[i])
+
+        h_n = spec.heldback * (T - 1)
+        held = partial(_fnn_loss, net, norm, x=ho_obs[:, :-1].reshape(h_n, D),
+                       u=ho_act[:, :-1].reshape(h_n, U),
+                       y=_targets(spec.target, ho_obs).reshape(h_n, D))
+    else:
+        params = net.init(k_init, spec._carry((1,)), jnp.zeros((1, D + act.shape[-1]), obs.dtype))
+        L = min(spec.window, T - 1)
+        n_tr = tr_obs.shape[0]
+
+        def loss(p, k):
+            ks, kt = jax.random.split(k)
+            s = jax.random.randint(ks, (spec.batch_size,), 0, n_tr)
+            t = jax.random.randint(kt, (spec.batch_size,), 0, T - L)[:, None] + jnp.arange(L + 1)
+            return _seq_loss(spec, net, norm, p, tr_obs[s[:, None], t], tr_act[s[:, None], t])
+
+        held = partial(_seq_loss, spec, net, norm, obs=ho_obs, act=ho_act)
+
+    opt = spec._optimizer()
+    rounds = -(-spec.num_steps // spec.eval_every)
+
+    def sgd(carry, k):
+        p, st = carry
+        g = jax.grad(loss)(p, k)
+        upd, st = opt.update(g, st, p)
+        return (optax.apply_updates(p, upd), st), None
+
+    def body(s):
+        p, st, best_p, best, wait, r, hist = s
+        ks = jax.random.split(jax.random.fold_in(k_train, r), spec.eval_every)
+        (p, st), _ = jax.lax.scan(sgd, (p, st), ks)
+        lo = held(p)
+        better = lo < best
+        best_p = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best_p)
+        return (p, st, best_p, jnp.where(better, lo, best), jnp.where(better, 0, wait + 1), r + 1,
+                hist.at[r].set(lo))
+
+    def cond(s):
+        return (s[5] < rounds) & (s[4] < spec.patience)
+
+    init = (params, opt.init(params), params, held(params), jnp.int32(0), jnp.int32(0),
+            jnp.full(rounds, jnp.nan, obs.dtype))
+    _, _, best_p, _, _, _, hist = jax.lax.while_loop(cond, body, init)
+    return best_p, norm, hist
+
+
+@partial(jax.jit, static_argnames="spec")
+def _fit_vmapped(spec: _Spec, obs, act, keys):
+    """``_fit_one`` vmapped over datasets ``obs (S,N,T,D)``, ``act (S,N,T,U)``, ``keys (S,)``."""
+    return jax.vmap(partial(_fit_one, spec))(obs, act, keys)
+
+
+# ---- forecasting ---------------------------------------------------------------------------
+def _future_actions(act, first: int, horizon: int):
+    """``(H', N, T, U)``: ``[k, n, t] = act[n, t + first + k]`` (clipped at the end)."""
+    T = act.shape[1]
+    idx = jnp.clip(jnp.arange(T)[None, :] + first + jnp.arange(horizon)[:, None], 0, T - 1)
+    return jnp.moveaxis(act[:, idx], 1, 0)
+
+
+def _mask_past_end(pred):
+    """NaN where ``t + h > T - 1`` in ``pred (N, T, H, D)``."""
+    T, H = pred.shape[1:3]
+    ok = jnp.arange(T)[:, None] + 1 + jnp.arange(H)[None, :] <= T - 1
+    return jnp.where(ok[None, :, :, None], pred, jnp.nan)
+
+
+@partial(jax.jit, static_argnames=("spec", "horizon"))
+def _forecast_fnn(spec: FNN, params, norm: _Norm, obs, act, horizon: int):
+    """Iterate the one-step map from every true ``x_t``: ``(N, T, H, D)``."""
+    net = spec._module(obs.shape[-1])
+
+    def step(x, u):
+        x = _next(spec.target, norm, x, net.apply(params, _inputs(norm, x, u)))
+        return x, x
+
+    _, pred = jax.lax.scan(step, obs, _future_actions(act, 0, horizon))  # (H, N, T, D)
+    return _mask_past_end(jnp.moveaxis(pred, 0, 2))
+
+
+@partial(jax.jit, static_argnames=("spec", "horizon"))
+def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon: int):
+    """Filter over the observed sequence, then roll out from every start: ``(N, T, H, D)``."""
+    N, T, D = obs.shape
+    net = spec._module(D)
+
+    def filt(c, xu):
+        c, y = net.apply(params, c, _inputs(norm, *xu))
+        return c, (c, _next(spec.target, norm, xu[0], y))
+
+    xs = (jnp.moveaxis(obs, 1, 0), jnp.moveaxis(act, 1, 0))
+    _, (carry, first) = jax.lax.scan(filt, spec._carry((N,)), xs)  # (T, N, ...), (T, N, D)
+    carry = jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), carry)  # (N, T, ...)
+    first = jnp.moveaxis(first, 0, 1)
+
+    def step(cx, u):
+        c, x = cx
+        c, y = net.apply(params, c, _inputs(norm, x, u))
+        x = _next(spec.target, norm, x, y)
+        return (c, x), x
+
+    _, rest = jax.lax.scan(step, (carry, first), _future_actions(act, 1, horizon - 1))
+    pred = jnp.concatenate([first[:, :, None], jnp.moveaxis(rest, 0, 2)], 2)
+    return _mask_past_end(pred)
+
+
+# ---- fits ----------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class NeuralFit:
+    """A trained baseline: ``spec``, ``params`` (flax tree), ``norm`` (input / target
+    statistics), ``history`` (held-back loss per evaluation, NaN after the stop), sizes."""
+
+    spec: _Spec
+    params: Any
+    norm: _Norm
+    history: np.ndarray
+    obs_dim: int
+    act_dim: int
+
+    @property
+    def num_params(self) -> int:
+        """Number of trainable parameters."""
+        return int(sum(np.size(a) for a in jax.tree.leaves(self.params)))
+
+    def forecast(self, obs, act=None, horizon: int = 1) -> np.ndarray:
+        """``(N, T, H, D)`` forecasts: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t with
+        the true ``u_t .. u_{t+h-1}``; NaN where ``t + h > T - 1``. ``act`` may be None when
+        the fit has no inputs."""
+        require_x64()
+        if not is_int(horizon, 1):
+            raise ValueError(f"horizon: expected a positive int, got {horizon!r}")
+        obs, act = _check_pair(obs, act, self.obs_dim, self.act_dim)
+        dt = self.spec._dtype
+        f = _forecast_fnn if isinstance(self.spec, FNN) else _forecast_recurrent
+        pred = f(self.spec, self.params, self.norm, jnp.asarray(obs, dt), jnp.asarray(act, dt),
+                 int(horizon))
+        return np.asarray(pred, dtype=np.float64)
+
+    def nmse(self, obs, act=None, horizons=(1,)) -> dict:
+        """Protocol NMSE averaged over sequences: ``{h: value}``."""
+        horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
+        if not horizons or not all(is_int(h, 1) for h in horizons):
+            raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
+        horizons = [int(h) for h in horizons]
+        obs, act = _check_pair(obs, act, self.obs_dim, self.act_dim)
+        pred = self.forecast(obs, act, max(horizons))
+        N, T = obs.shape[:2]
+        per_seq = _forecast.nmse(obs, pred, np.full(N, T), horizons, first_start=0)
+        return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
+
+
+# ---- validation ----------------------------------------------------------------------------
+def _check_array(x, name: str, ndim: int = 3) -> np.ndarray:
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: expected a numeric array, got {type(x).__name__}") from e
+    if arr.ndim != ndim:
+        raise ValueError(f"{name}: expected {ndim} dimensions (N, T, .), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains NaN or infinite values")
+    return arr
+
+
+def _check_pair(obs, act, obs_dim=None, act_dim=None, name: str = ""):
+    """Validated float64 ``obs (N,T,D)``, ``act (N,T,U)`` (``act`` None means U = 0)."""
+    obs = _check_array(obs, f"{name}obs")
+    N, T, D = obs.shape
+    if act is None:
+        if act_dim:
+            raise ValueError(f"{name}act: the fit has {act_dim} inputs, act is required")
+        act = np.zeros((N, T, 0))
+    act = _check_array(act, f"{name}act")
+    if act.shape[:2] != (N, T):
+        raise ValueError(f"{name}act: expected shape ({N}, {T}, U) to match obs, got {act.shape}")
+    if obs_dim is not None and D != obs_dim:
+        raise ValueError(f"{name}obs: the fit has obs_dim {obs_dim}, got shape {obs.shape}")
+    if act_dim is not None and act.shape[2] != act_dim:
+        raise ValueError(f"{name}act: the fit has act_dim {act_dim}, got shape {act.shape}")
+    return obs, act
+
+
+def _check_datasets(datasets):
+    """Stacked ``obs (S,N,T,D)``, ``act (S,N,T,U)`` from a list of pairs / Datasets."""
+    if not isinstance(datasets, (list, tuple)) or not datasets:
+        raise ValueError("datasets: expected a non-empty list of (obs, act) pairs or Datasets")
+    pairs = []
+    for i, d in enumerate(datasets):
+        if hasattr(d, "obs"):
+            d = (d.obs, getattr(d, "act", None))
+        if not isinstance(d, (list, tuple)) or len(d) != 2:
+            raise ValueError(f"datasets[{i}]: expected an (obs, act) pair or a Dataset")
+        pairs.append(_check_pair(*d, name=f"datasets[{i}]."))
+    shapes = {(o.shape, a.shape) for o, a in pairs}
+    if len(shapes) != 1:
+        raise ValueError(f"datasets: all datasets must have the same shapes, got {sorted(shapes)}")
+    return np.stack([o for o, _ in pairs]), np.stack([a for _, a in pairs])
