@@ -111,6 +111,9 @@ def as_batch(obs, act=None, *, obs_dim: int, act_dim: int, min_length: int = 1,
                 raise ValueError("obs: the Dataset has non-zero actions but the model has "
                                  "act_dim=0")
             act = None
+    if act_dim == 0 and isinstance(act, np.ndarray | jax.Array) and act.ndim >= 2 \
+            and act.shape[-1] == 0:
+        act = None  # zero-width actions are no actions
     obs_l = _as_list(obs, "obs", obs_dim)
     if act is None:
         if act_dim > 0:

@@ -250,9 +250,10 @@ def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10
         n = min(chunk, num_iters - it)
         it += n
         bar.update(n)
-        last = objs[-1]
-        if np.any(np.isfinite(last)):
-            bar.set_postfix(objective=f"{np.nanmean(np.nanmax(last, -1)):.6g}")
+        if progress:  # mean over datasets of the best restart (finished fits report NaN)
+            best = np.max(np.where(np.isfinite(objs[-1]), objs[-1], -np.inf), -1)
+            if np.any(np.isfinite(best)):
+                bar.set_postfix(objective=f"{best[np.isfinite(best)].mean():.6g}")
         if bool(np.all(np.asarray(state.done))):
             break
     bar.close()

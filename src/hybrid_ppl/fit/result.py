@@ -55,6 +55,22 @@ class FitResult:
     def objective(self) -> float:
         return float(self.history[-1])
 
+    @property
+    def num_params(self) -> int:
+        """Free parameters of the dynamics, transitions and controls (a covariance counts its
+        ``D(D+1)/2`` free entries); the initial-state distribution is left out, as in the
+        paper's parameter table."""
+        n = 0
+        for site, v in self.params.items():
+            if site.startswith("init_"):
+                continue
+            shape = np.shape(v)
+            if site.endswith("_cov"):
+                n += int(np.prod(shape[:-2])) * shape[-1] * (shape[-1] + 1) // 2
+            else:
+                n += int(np.prod(shape))
+        return n
+
     def _design(self, obs, act, lengths=None):
         return compiled_design(self.spec)(self.spec.batch(obs, act, lengths), self.input_stats)
 

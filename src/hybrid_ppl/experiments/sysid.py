@@ -1,0 +1,320 @@
+"""The system-identification study: every model x size on 24 splits of 5 tasks, all horizons.
+
+The protocol (``docs/protocol.md``): per task a pool of 25 exploration rollouts and a test set of
+5 rollouts of 250 steps from the environments; 24 splits of 10 pool rollouts; one model per split
+and size; the mode-rollout NMSE at every horizon on the test set (and on its first 100 steps, the
+authors' code's test length). Results go to ``<out>/<task>.json`` (+ ``.csv``), one entry per
+(model, size), written as each finishes: a rerun continues where an interrupted one stopped and,
+the timings aside, writes the same file.
+
+    from hybrid_ppl.experiments import sysid
+    sysid.run(["pendulum-trig"], ["rarhmm", "fnn"], sysid.QUICK, "results/quick/sysid")
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from .. import envs
+from ..components import Neural
+from ..config import require_x64
+from ..model import ARHMM, RARHMM
+
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+MODELS = ("rarhmm", "arhmm", "fnn", "rnn", "lstm", "gp")
+LABELS = {"rarhmm": "rAR-HMM", "arhmm": "AR-HMM", "fnn": "FNN", "rnn": "RNN", "lstm": "LSTM",
+          "gp": "GP"}
+LONG = (1, 5, 10, 15, 20, 25)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One system in one observation space: ``env``, ``observation``, rollout length of the
+    training pool, forecast horizons, width of the rAR-HMM's neural link, whether the GP runs."""
+
+    env: str
+    observation: str
+    num_steps: int
+    horizons: tuple[int, ...] = LONG
+    hidden: int = 24
+    gp: bool = True
+    act: bool = True
+
+
+TASKS = {
+    "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
+    "pendulum-joint": Task("pendulum", "joint", 250),
+    "pendulum-trig": Task("pendulum", "trig", 250),
+    "cartpole-joint": Task("cartpole", "joint", 250),
+    "cartpole-trig": Task("cartpole", "trig", 250),
+}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Sizes, seeds and budgets of a study. ``grids[model]`` lists the sizes (K for the HMMs,
+    hidden width for the networks, ``0`` for the GP's one configuration); ``ball_k`` replaces the
+    HMM grid on the ball (the paper's K = 2)."""
+
+    num_pool: int = 25
+    num_per_split: int = 10
+    num_splits: int = 24
+    num_test: int = 5
+    test_steps: int = 250
+    short_test_steps: int = 100
+    em_iters: int = 100
+    restarts: int = 1
+    pool_seed: int = 0
+    test_seed: int = 1
+    split_seed: int = 0
+    fit_seed: int = 0
+    grids: dict = field(default_factory=lambda: {
+        "rarhmm": (3, 5, 7, 9), "arhmm": (3, 5, 7, 9), "fnn": (16, 32, 64, 128, 256, 512),
+        "rnn": (16, 32, 64, 128, 256), "lstm": (16, 32, 64, 128), "gp": (0,)})
+    ball_k: tuple[int, ...] = (2,)
+
+    def sizes(self, model: str, task: str) -> tuple[int, ...]:
+        if model in ("rarhmm", "arhmm") and task == "ball":
+            return tuple(self.ball_k)
+        return tuple(self.grids.get(model, ()))
+
+
+FULL = Protocol()
+QUICK = Protocol(num_splits=3, em_iters=50, grids={
+    "rarhmm": (5,), "arhmm": (5,), "fnn": (32,), "rnn": (32,), "lstm": (32,), "gp": (0,)})
+
+
+# ---- data ----------------------------------------------------------------------------------
+def task_data(task: str, protocol: Protocol):
+    """``(pool, test, splits)``: the 25-rollout training pool and the test set (Datasets) and the
+    ``(num_splits, num_per_split)`` pool indices of the splits."""
+    t = TASKS[task]
+    pool = envs.random_rollouts(t.env, seed=protocol.pool_seed, num_rollouts=protocol.num_pool,
+                                num_steps=t.num_steps, observation=t.observation)
+    test = envs.random_rollouts(t.env, seed=protocol.test_seed, num_rollouts=protocol.num_test,
+                                num_steps=protocol.test_steps, observation=t.observation)
+    idx = envs.splits(protocol.num_pool, protocol.num_per_split, protocol.num_splits,
+                      seed=protocol.split_seed)
+    return pool, test, idx
+
+
+def _arrays(data, task: Task):
+    obs = np.asarray(data.obs)
+    act = np.asarray(data.act) if task.act else np.zeros(obs.shape[:2] + (0,))
+    return obs, act
+
+
+# ---- model families --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EM:
+    """The (r)AR-HMM family as a baseline-style spec: ``fit_many`` runs EM on all splits as one
+    compiled program (:func:`hybrid_ppl.fit_em_many`)."""
+
+    spec: RARHMM
+    num_iters: int
+    restarts: int
+
+    def fit_many(self, datasets, seed: int = 0):
+        from ..fit import fit_em_many
+        return fit_em_many(self.spec, list(datasets), num_iters=self.num_iters, restarts=self.restarts,
+                           seed=seed, progress=False)
+
+
+def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
+           protocol: Protocol):
+    """The spec of one (model, size): an object with ``fit_many(datasets, seed)``."""
+    t = TASKS[task]
+    if model == "rarhmm":
+        return EM(RARHMM(size, obs_dim, act_dim, transitions=Neural(hidden=(t.hidden,))),
+                  protocol.em_iters, protocol.restarts)
+    if model == "arhmm":
+        return EM(ARHMM(size, obs_dim, act_dim), protocol.em_iters, protocol.restarts)
+    if model in ("fnn", "rnn", "lstm"):
+        from ..baselines import neural
+        return {"fnn": neural.FNN, "rnn": neural.RNN, "lstm": neural.LSTM}[model](width=size)
+    if model == "gp":
+        from ..baselines import gp
+        return gp.GP()
+    raise ValueError(f"models: unknown model {model!r}; expected some of {MODELS}")
+
+
+@contextlib.contextmanager
+def compile_seconds():
+    """Seconds XLA spent compiling inside the block: ``with compile_seconds() as c: ...;
+    c[0]``."""
+    total = [0.0]
+
+    def listen(event, duration, **kw):
+        if event == _COMPILE_EVENT:
+            total[0] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield total
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def _summary(values) -> dict:
+    v = np.asarray(values, float)
+    return {"mean": float(np.mean(v)), "std": float(np.std(v)), "median": float(np.median(v)),
+            "worst": float(np.max(v)), "values": v.tolist()}
+
+
+def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -> dict:
+    """Fit one (model, size) on every split and score every fit: the stored entry."""
+    t = TASKS[task]
+    pool, test, idx = data if data is not None else task_data(task, protocol)
+    obs, act = _arrays(pool, t)
+    tobs, tact = _arrays(test, t)
+    spec = family(model, size, task, obs.shape[-1], act.shape[-1], protocol)
+    datasets = [(obs[i], act[i]) for i in idx]
+    t0 = time.perf_counter()
+    with compile_seconds() as c_fit:
+        fits = spec.fit_many(datasets, seed=protocol.fit_seed)
+    fit_s = time.perf_counter() - t0
+    evals = {"test": (tobs, tact)}
+    if t.horizons[-1] < protocol.short_test_steps - 1:  # the authors' 100-step test rollouts
+        n = protocol.short_test_steps
+        evals["test100"] = (tobs[:, :n], tact[:, :n])
+    scores, eval_s = {k: [] for k in evals}, []
+    with compile_seconds() as c_eval:
+        for f in fits:
+            t1 = time.perf_counter()
+            for k, (o, a) in evals.items():
+                scores[k].append(f.nmse(o, a, horizons=t.horizons))
+            eval_s.append(time.perf_counter() - t1)
+    entry = {
+        "model": LABELS[model], "key": model, "size": int(size),
+        "num_params": int(fits[0].num_params),
+        "fit_seconds": fit_s, "fit_compile_seconds": c_fit[0],
+        "eval_seconds_first": eval_s[0], "eval_compile_seconds": c_eval[0],
+        "eval_seconds_median": float(np.median(eval_s[1:] if len(eval_s) > 1 else eval_s)),
+    }
+    for k, rows in scores.items():
+        entry[k] = {str(h): _summary([r[h] for r in rows]) for h in t.horizons}
+    if isinstance(spec, EM):
+        steps = tobs.shape[0] * tobs.shape[1]
+        ll = [float(np.sum(f.log_likelihood(tobs, tact))) / steps for f in fits]
+        entry["test_loglik_per_step"] = _summary(ll)
+        entry["converged"] = [bool(f.converged) for f in fits]
+    return entry
+
+
+# ---- storage ---------------------------------------------------------------------------------
+def _machine() -> dict:
+    return {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "platform": platform.platform(), "python": platform.python_version()}
+
+
+def _versions() -> dict:
+    from importlib.metadata import version
+    out = {}
+    for name in ("hybrid-ppl", "jax", "numpyro", "flax", "optax", "tinygp", "numpy"):
+        try:
+            out[name] = version(name)
+        except Exception:  # not installed
+            out[name] = None
+    return out
+
+
+def _protocol_dict(protocol: Protocol, task: str) -> dict:
+    d = dataclasses.asdict(protocol)
+    d["grids"] = {m: list(protocol.sizes(m, task)) for m in MODELS}
+    d.pop("ball_k")
+    d["task"] = dataclasses.asdict(TASKS[task])
+    return json.loads(json.dumps(d))
+
+
+def load(path) -> dict:
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def _write(path: Path, result: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, path)
+    rows = ["task,model,size,num_params,test,horizon,mean,std,median,worst,fit_seconds"]
+    for e in result["entries"].values():
+        for k in ("test", "test100"):
+            for h, s in e.get(k, {}).items():
+                rows.append(f"{result['task']},{e['model']},{e['size']},{e['num_params']},{k},"
+                            f"{h},{s['mean']:.6g},{s['std']:.6g},{s['median']:.6g},"
+                            f"{s['worst']:.6g},{e['fit_seconds']:.3f}")
+    path.with_suffix(".csv").write_text("\n".join(rows) + "\n")
+
+
+def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress: bool = True,
+        fresh: bool = False) -> dict:
+    """Run (or resume) the study; returns ``{task: result dict}`` as written to ``out``."""
+    require_x64()
+    tasks, models = list(tasks), list(models)
+    for t in tasks:
+        if t not in TASKS:
+            raise ValueError(f"tasks: unknown task {t!r}; expected some of {tuple(TASKS)}")
+    for m in models:
+        if m not in MODELS:
+            raise ValueError(f"models: unknown model {m!r}; expected some of {MODELS}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    units = [(t, m, s) for t in tasks for m in models if m != "gp" or TASKS[t].gp
+             for s in protocol.sizes(m, t)]
+    results = {}
+    for t in tasks:
+        path = out / f"{t}.json"
+        proto = _protocol_dict(protocol, t)
+        if path.exists() and not fresh:
+            old = load(path)
+            if old["protocol"] != proto:
+                raise ValueError(f"out: {path} holds a study with another protocol; pass "
+                                 "fresh=True (--fresh) to overwrite it or choose another out")
+            results[t] = old
+        else:
+            results[t] = {"task": t, "protocol": proto, "machine": _machine(),
+                          "versions": _versions(), "entries": {}}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(units) * protocol.num_splits, unit="fit")
+    data = {}
+    for t, m, s in units:
+        key = f"{m}/{s}"
+        if key in results[t]["entries"]:
+            if bar is not None:
+                bar.update(protocol.num_splits)
+            continue
+        if bar is not None:
+            bar.set_description(f"{t} {LABELS[m]} {s}")
+        if t not in data:
+            data = {t: task_data(t, protocol)}  # one task's data in memory at a time
+        results[t]["entries"][key] = run_entry(t, m, s, protocol, data[t])
+        _write(out / f"{t}.json", results[t])
+        if bar is not None:
+            bar.update(protocol.num_splits)
+    if bar is not None:
+        bar.close()
+    return results
+
+
+def best(result: dict, test: str = "test") -> dict:
+    """Per model family the entry of its best size: lowest mean over horizons of the log mean
+    NMSE (the paper reports each family at its best size)."""
+    out = {}
+    for e in result["entries"].values():
+        if test not in e:
+            continue
+        score = np.mean([np.log(max(s["mean"], 1e-300)) for s in e[test].values()])
+        if e["model"] not in out or score < out[e["model"]][0]:
+            out[e["model"]] = (score, e)
+    return {m: e for m, (_, e) in out.items()}
