@@ -197,9 +197,11 @@ class _Spec:
                              f"sequences (training ones besides the held-back), got {N}")
         if T < 2:
             raise ValueError(f"datasets: sequences need at least 2 steps, got T={T}")
-        dt = self._dtype
-        keys = jnp.stack([jax.random.key(seed)] * obs.shape[0])
-        params, norm, hist = _fit_vmapped(self, jnp.asarray(obs, dt), jnp.asarray(act, dt), keys)
+        dt, rng = self._dtype, np.random.default_rng(seed)
+        params = _init_params(self, obs.shape[-1], act.shape[-1], rng)
+        draws = _schedule(self, N - self.heldback, T, rng)
+        params, norm, hist = _fit_vmapped(self, jnp.asarray(obs, dt), jnp.asarray(act, dt),
+                                          params, draws)
         params, norm, hist = jax.device_get((params, norm, hist))
         return [NeuralFit(self, jax.tree.map(lambda a, i=i: a[i], params),
                           jax.tree.map(lambda a, i=i: a[i], norm), hist[i], obs.shape[-1],
@@ -283,56 +285,86 @@ def _seq_loss(spec: _Recurrent, net, norm: _Norm, params, obs, act):
     return jnp.mean((jnp.moveaxis(pred, 0, 1) - y) ** 2)
 
 
-def _fit_one(spec: _Spec, obs, act, key):
-    """Train on one dataset ``obs (N,T,D)``, ``act (N,T,U)``; returns ``(best params, norm,
-    held-back loss per evaluation (R,) NaN after the stop)``."""
+def _init_params(spec: _Spec, obs_dim: int, act_dim: int, rng: np.random.Generator):
+    """Initial parameters drawn on the host with flax's default initialisers (LeCun-normal
+    kernels, orthogonal recurrent kernels, zero biases): no compiled random-number code."""
+    dt = spec._dtype
+    v = jax.ShapeDtypeStruct((1, obs_dim + act_dim), dt)
+    args = (v,) if isinstance(spec, FNN) else (spec._carry((1,)), v)
+    shapes = jax.eval_shape(spec._module(obs_dim).init, jax.random.key(0), *args)
+
+    def draw(path, leaf):
+        names = [getattr(k, "key", "") for k in path]
+        if names[-1] == "bias":
+            return np.zeros(leaf.shape, dt)
+        if names[-2] in ("h", "hi", "hf", "hg", "ho") and names[-3].startswith("cell_"):
+            q, r = np.linalg.qr(rng.standard_normal(leaf.shape))
+            return (q * np.sign(np.diag(r))).astype(dt)
+        z = rng.standard_normal(leaf.shape)  # truncated at 2 sd (redrawn), as flax
+        while np.any(bad := np.abs(z) > 2):
+            z[bad] = rng.standard_normal(int(bad.sum()))
+        return (z / 0.87962566103423978 / np.sqrt(leaf.shape[0])).astype(dt)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
+def _schedule(spec: _Spec, num_train: int, T: int, rng: np.random.Generator):
+    """Mini-batch draws for every optimiser step, ``(R, eval_every, B)`` integer arrays: FNN the
+    transition index into the ``num_train * (T-1)`` training transitions; RNN / LSTM ``(sequence,
+    window start)``."""
+    R, E = _rounds(spec), spec.eval_every
+    if isinstance(spec, FNN):
+        n = num_train * (T - 1)
+        return (rng.integers(0, n, (R, E, min(spec.batch_size, n)), dtype=np.int32),)
+    L = min(spec.window, T - 1)
+    return (rng.integers(0, num_train, (R, E, spec.batch_size), dtype=np.int32),
+            rng.integers(0, T - L, (R, E, spec.batch_size), dtype=np.int32))
+
+
+def _rounds(spec: _Spec) -> int:
+    """Number of evaluations: ``ceil(num_steps / eval_every)``."""
+    return -(-spec.num_steps // spec.eval_every)
+
+
+def _fit_one(spec: _Spec, obs, act, params, draws):
+    """Train on one dataset ``obs (N,T,D)``, ``act (N,T,U)`` from ``params`` with the mini-batch
+    ``draws`` of :func:`_schedule`; returns ``(best params, norm, held-back loss per evaluation
+    (R,), NaN after the stop)``."""
     N, T, D = obs.shape
-    tr_obs, tr_act = obs[: N - spec.heldback], act[: N - spec.heldback]
-    ho_obs, ho_act = obs[N - spec.heldback:], act[N - spec.heldback:]
+    U, n_tr = act.shape[-1], N - spec.heldback
+    tr_obs, tr_act, ho_obs, ho_act = obs[:n_tr], act[:n_tr], obs[n_tr:], act[n_tr:]
     norm = _norm(spec, tr_obs, tr_act)
     net = spec._module(D)
-    k_init, k_train = jax.random.split(key)
     if isinstance(spec, FNN):
-        params = net.init(k_init, jnp.zeros((1, D + act.shape[-1]), obs.dtype))
-        x_n, U = tr_obs.shape[0] * (T - 1), act.shape[-1]
-        x, u = tr_obs[:, :-1].reshape(x_n, D), tr_act[:, :-1].reshape(x_n, U)
-        y = _targets(spec.target, tr_obs).reshape(x_n, D)
-        B = min(spec.batch_size, x_n)
+        x, u = tr_obs[:, :-1].reshape(-1, D), tr_act[:, :-1].reshape(-1, U)
+        y = _targets(spec.target, tr_obs).reshape(-1, D)
 
-        def loss(p, k):
-            i = jax.random.randint(k, (B,), 0, x_n)
-            return _fnn_loss(net, norm, p, x[i], u[i], y[i])
+        def loss(p, i):
+            return _fnn_loss(net, norm, p, x[i[0]], u[i[0]], y[i[0]])
 
         h_n = spec.heldback * (T - 1)
         held = partial(_fnn_loss, net, norm, x=ho_obs[:, :-1].reshape(h_n, D),
                        u=ho_act[:, :-1].reshape(h_n, U),
                        y=_targets(spec.target, ho_obs).reshape(h_n, D))
     else:
-        params = net.init(k_init, spec._carry((1,)), jnp.zeros((1, D + act.shape[-1]), obs.dtype))
-        L = min(spec.window, T - 1)
-        n_tr = tr_obs.shape[0]
+        steps = jnp.arange(min(spec.window, T - 1) + 1)
 
-        def loss(p, k):
-            ks, kt = jax.random.split(k)
-            s = jax.random.randint(ks, (spec.batch_size,), 0, n_tr)
-            t = jax.random.randint(kt, (spec.batch_size,), 0, T - L)[:, None] + jnp.arange(L + 1)
-            return _seq_loss(spec, net, norm, p, tr_obs[s[:, None], t], tr_act[s[:, None], t])
+        def loss(p, i):
+            s, t = i[0][:, None], i[1][:, None] + steps
+            return _seq_loss(spec, net, norm, p, tr_obs[s, t], tr_act[s, t])
 
         held = partial(_seq_loss, spec, net, norm, obs=ho_obs, act=ho_act)
 
     opt = spec._optimizer()
-    rounds = -(-spec.num_steps // spec.eval_every)
 
-    def sgd(carry, k):
+    def sgd(carry, i):
         p, st = carry
-        g = jax.grad(loss)(p, k)
-        upd, st = opt.update(g, st, p)
+        upd, st = opt.update(jax.grad(loss)(p, i), st, p)
         return (optax.apply_updates(p, upd), st), None
 
     def body(s):
         p, st, best_p, best, wait, r, hist = s
-        ks = jax.random.split(jax.random.fold_in(k_train, r), spec.eval_every)
-        (p, st), _ = jax.lax.scan(sgd, (p, st), ks)
+        (p, st), _ = jax.lax.scan(sgd, (p, st), tuple(d[r] for d in draws))
         lo = held(p)
         better = lo < best
         best_p = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best_p)
@@ -340,18 +372,19 @@ def _fit_one(spec: _Spec, obs, act, key):
                 hist.at[r].set(lo))
 
     def cond(s):
-        return (s[5] < rounds) & (s[4] < spec.patience)
+        return (s[5] < _rounds(spec)) & (s[4] < spec.patience)
 
     init = (params, opt.init(params), params, held(params), jnp.int32(0), jnp.int32(0),
-            jnp.full(rounds, jnp.nan, obs.dtype))
+            jnp.full(_rounds(spec), jnp.nan, obs.dtype))
     _, _, best_p, _, _, _, hist = jax.lax.while_loop(cond, body, init)
     return best_p, norm, hist
 
 
 @partial(jax.jit, static_argnames="spec")
-def _fit_vmapped(spec: _Spec, obs, act, keys):
-    """``_fit_one`` vmapped over datasets ``obs (S,N,T,D)``, ``act (S,N,T,U)``, ``keys (S,)``."""
-    return jax.vmap(partial(_fit_one, spec))(obs, act, keys)
+def _fit_vmapped(spec: _Spec, obs, act, params, draws):
+    """``_fit_one`` vmapped over datasets ``obs (S,N,T,D)``, ``act (S,N,T,U)`` (the initial
+    ``params`` and the ``draws`` are shared)."""
+    return jax.vmap(partial(_fit_one, spec), (0, 0, None, None))(obs, act, params, draws)
 
 
 # ---- forecasting ---------------------------------------------------------------------------
