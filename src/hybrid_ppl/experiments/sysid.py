@@ -126,8 +126,8 @@ class EM:
 
     def fit_many(self, datasets, seed: int = 0):
         from ..fit import fit_em_many
-        return fit_em_many(self.spec, list(datasets), num_iters=self.num_iters, restarts=self.restarts,
-                           seed=seed, progress=False)
+        return fit_em_many(self.spec, list(datasets), num_iters=self.num_iters,
+                           restarts=self.restarts, seed=seed, progress=False)
 
 
 def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,

@@ -1,0 +1,121 @@
+"""Figures and tables of the system-identification study, from its result files.
+
+    figures.write_all("results/sysid")   # <task>.png, sysid.png (all tasks), table.md
+
+Every model family is drawn at its best size (:func:`hybrid_ppl.experiments.sysid.best`), as the
+paper did; the paper's rAR-HMM curve is overlaid dashed.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from . import sysid
+
+ORDER = ("rAR-HMM", "AR-HMM", "FNN", "RNN", "LSTM", "GP")
+COLORS = dict(zip(ORDER, ("C3", "C0", "C2", "C1", "C4", "C5"), strict=True))
+FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
+
+
+def paper() -> dict:
+    """The paper's numbers: ``{"nmse": {task: {model: {h: value}}}, "parameters": ...}``."""
+    return json.loads(resources.files(__package__).joinpath("paper_sysid.json").read_text())
+
+
+def plot_task(result: dict, ax, test: str = "test") -> None:
+    """NMSE vs horizon of every family (best size) of one task's result onto ``ax``."""
+    task = result["task"]
+    ref = paper()["nmse"].get(task, {}).get("rAR-HMM")
+    for model, e in sorted(sysid.best(result, test).items(), key=lambda kv: ORDER.index(kv[0])):
+        hs = [int(h) for h in e[test]]
+        mean = np.maximum([e[test][str(h)]["mean"] for h in hs], FLOOR)
+        ax.plot(hs, mean, "o-", color=COLORS[model], label=f"{model} ({e['size']})", ms=4)
+    if ref:
+        hs = sorted(int(h) for h in ref)
+        ax.plot(hs, np.maximum([ref[str(h)] for h in hs], FLOOR), "--", color=COLORS["rAR-HMM"],
+                label="rAR-HMM, paper")
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon h (steps)")
+    ax.set_ylabel("NMSE")
+    ax.set_title(task)
+    ax.grid(True, which="major", alpha=0.3)
+
+
+def write_all(directory, test: str = "test") -> list[Path]:
+    """Write one PNG per task, the combined panel ``sysid.png`` and ``table.md``; returns the
+    paths written."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    results = {t: sysid.load(directory / f"{t}.json") for t in sysid.TASKS
+               if (directory / f"{t}.json").exists()}
+    written = []
+    for task, result in results.items():
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        plot_task(result, ax, test)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        written.append(directory / f"{task}.png")
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    if results:
+        fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4),
+                                 squeeze=False)
+        for ax, result in zip(axes[0], results.values(), strict=True):
+            plot_task(result, ax, test)
+        axes[0][0].legend(fontsize=6)
+        fig.tight_layout()
+        written.append(directory / "sysid.png")
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    written.append(directory / "table.md")
+    written[-1].write_text(table(results))
+    return written
+
+
+def _fmt(x) -> str:
+    return "—" if x is None else ("0" if x == 0 else f"{x:.2g}")
+
+
+def table(results: dict) -> str:
+    """Markdown: per task and family (best size) the mean NMSE over the splits at the paper's
+    table horizons, ours (worst split in parentheses) vs the paper's, parameter counts, and the
+    rAR-HMM on the 100-step test rollouts of the authors' code."""
+    ref = paper()
+    lines = []
+    for task, result in results.items():
+        hs = ("1", "20", "100") if task == "ball" else ("1", "10", "25")
+        n = result["protocol"]["num_splits"]
+        lines += [f"### {task} ({n} splits)", "",
+                  "| model (size) | params (paper) | " + " | ".join(
+                      f"h={h} ours (worst) | paper" for h in hs) + " |",
+                  "|---|---|" + "---|---|" * len(hs)]
+        best = sysid.best(result)
+        for model in ORDER:
+            if model not in best:
+                continue
+            e = best[model]
+            p = ref["parameters"].get(model, {}).get(task, {})
+            cells = []
+            for h in hs:
+                s = e["test"].get(h)
+                ours = "—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})"
+                cells += [ours, _fmt(ref["nmse"].get(task, {}).get(model, {}).get(h))]
+            lines.append(f"| {model} ({e['size']}) | {e['num_params']} "
+                         f"({p.get('total', '—')}) | " + " | ".join(cells) + " |")
+        short = sysid.best(result, "test100").get("rAR-HMM")
+        if short:
+            cells = []
+            for h in hs:
+                s = short["test100"].get(h)
+                cells += ["—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})", ""]
+            lines.append(f"| rAR-HMM ({short['size']}), 100-step test rollouts | "
+                         f"{short['num_params']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
