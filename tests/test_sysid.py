@@ -1,0 +1,96 @@
+"""The system-identification study end to end on a tiny configuration: files, numbers, resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hybrid_ppl import cli
+from hybrid_ppl.experiments import figures, sysid
+
+TINY = sysid.Protocol(num_pool=4, num_per_split=2, num_splits=2, num_test=2, em_iters=3,
+                      grids={"rarhmm": (2,), "arhmm": (2,)})
+TASK = "pendulum-trig"
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sysid")
+    return out, sysid.run([TASK], ["arhmm", "rarhmm"], TINY, out, progress=False)
+
+
+def test_files_and_numbers(study):
+    out, results = study
+    stored = json.loads((out / f"{TASK}.json").read_text())
+    assert stored == json.loads(json.dumps(results[TASK]))
+    assert set(stored["entries"]) == {"arhmm/2", "rarhmm/2"}
+    hs = [str(h) for h in sysid.TASKS[TASK].horizons]
+    for e in stored["entries"].values():
+        assert list(e["test"]) == hs and list(e["test100"]) == hs
+        for s in e["test"].values():
+            v = np.asarray(s["values"])
+            assert v.shape == (TINY.num_splits,) and np.all(np.isfinite(v)) and np.all(v > 0)
+            assert s["mean"] == pytest.approx(v.mean()) and s["worst"] == v.max()
+        assert e["fit_seconds"] > 0 and e["fit_compile_seconds"] >= 0
+    # AR-HMM, K=2, D=3, U=1: 2 x (3 x 5 weights + 6 covariance entries) + 2 x 2 transitions
+    assert stored["entries"]["arhmm/2"]["num_params"] == 46
+    csv = (out / f"{TASK}.csv").read_text().splitlines()
+    assert csv[0].startswith("task,model,size")
+    assert len(csv) == 1 + 2 * 2 * len(hs)  # entries x (test, test100) x horizons
+
+
+def test_the_study_is_the_library_fit(study):
+    """An entry's numbers are those of fitting one split with the library directly."""
+    _, results = study
+    pool, test, idx = sysid.task_data(TASK, TINY)
+    spec = sysid.family("arhmm", 2, TASK, 3, 1, TINY).spec
+    fit = spec.fit(pool.obs[idx[1]], pool.act[idx[1]], num_iters=TINY.em_iters, progress=False,
+                   seed=TINY.fit_seed)
+    direct = fit.nmse(test.obs, test.act, horizons=[1, 25])
+    e = results[TASK]["entries"]["arhmm/2"]["test"]
+    assert e["1"]["values"][1] == pytest.approx(direct[1], rel=1e-6)
+    assert e["25"]["values"][1] == pytest.approx(direct[25], rel=1e-6)
+
+
+def test_resume_after_interruption_gives_the_same_file(study):
+    out, results = study
+    path = out / f"{TASK}.json"
+    full = json.loads(path.read_text())
+    cut = json.loads(path.read_text())
+    del cut["entries"]["rarhmm/2"]  # as if interrupted before the last entry finished
+    path.write_text(json.dumps(cut))
+    again = sysid.run([TASK], ["arhmm", "rarhmm"], TINY, out, progress=False)[TASK]
+    assert again["entries"]["arhmm/2"] == full["entries"]["arhmm/2"]  # kept, not refitted
+    new, old = again["entries"]["rarhmm/2"], full["entries"]["rarhmm/2"]
+    for k in ("test", "test100"):
+        assert new[k] == old[k]
+    assert list(again["entries"]) == list(full["entries"])
+
+
+def test_figures_and_table(study):
+    out, _ = study
+    written = figures.write_all(out)
+    assert {p.name for p in written} == {f"{TASK}.png", "sysid.png", "table.md"}
+    assert all(p.stat().st_size > 1000 for p in written if p.suffix == ".png")
+    md = (out / "table.md").read_text()
+    assert "| rAR-HMM (2) |" in md and "| AR-HMM (2) | 46 (130) |" in md
+    assert "100-step test rollouts" in md
+
+
+def test_bad_input(study, tmp_path):
+    out, _ = study
+    with pytest.raises(ValueError, match="tasks"):
+        sysid.run(["pendulum"], ["arhmm"], TINY, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="models"):
+        sysid.run([TASK], ["hmm"], TINY, tmp_path, progress=False)
+    other = sysid.Protocol(num_pool=4, num_per_split=2, num_splits=3, num_test=2, em_iters=3,
+                           grids={"arhmm": (2,)})
+    with pytest.raises(ValueError, match="another protocol"):
+        sysid.run([TASK], ["arhmm"], other, out, progress=False)
+    with pytest.raises(SystemExit):
+        cli.main(["sysid", "--task", "pendulum"])
+
+
+def test_cli_defaults():
+    args = cli._parser().parse_args(["sysid", "--quick"])
+    assert args.task == list(sysid.TASKS) and args.models == list(sysid.MODELS) and args.quick
