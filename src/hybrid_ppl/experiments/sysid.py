@@ -165,10 +165,10 @@ def compile_seconds():
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def _summary(values) -> dict:
+def _summary(values, higher_is_better: bool = False) -> dict:
     v = np.asarray(values, float)
     return {"mean": float(np.mean(v)), "std": float(np.std(v)), "median": float(np.median(v)),
-            "worst": float(np.max(v)), "values": v.tolist()}
+            "worst": float(np.min(v) if higher_is_better else np.max(v)), "values": v.tolist()}
 
 
 def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -> dict:
@@ -206,7 +206,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     if isinstance(spec, EM):
         steps = tobs.shape[0] * tobs.shape[1]
         ll = [float(np.sum(f.log_likelihood(tobs, tact))) / steps for f in fits]
-        entry["test_loglik_per_step"] = _summary(ll)
+        entry["test_loglik_per_step"] = _summary(ll, higher_is_better=True)
         entry["converged"] = [bool(f.converged) for f in fits]
     return entry
 
