@@ -163,6 +163,20 @@ def test_rejected_transition_steps_shrink_the_step_size_until_one_is_accepted():
     assert any(changed)  # ... and after backing off, steps are accepted
 
 
+def test_a_rejected_gradient_m_step_is_a_stall_not_convergence():
+    """An estimate left unchanged because the gradient steps were rejected has the objective of
+    its predecessor; EM must not stop there as if it had converged."""
+    spec = SPEC
+    d = spec.design(spec.batch(*_toy()))
+    params = hp.fit.kmeans_init(spec, d, jax.random.key(0))
+    state = init_state(spec, params, jax.random.key(1), 10)
+    state = state._replace(objective=e_step(spec, params, d)[1])  # params == prev: no change
+    for accepted in (False, True):
+        opt = state.opt_state._replace(accepted=jnp.asarray(accepted))
+        new, _ = em_step(spec, d, 1e-9, state._replace(opt_state=opt))
+        assert bool(new.converged) == accepted and bool(new.done) == accepted
+
+
 # ---- defect 7: empty states with concentration 1
 def test_stationary_rows_without_mass_are_uniform():
     tr = Stationary(concentration=1.0)

@@ -30,11 +30,13 @@ from .features import monomials, num_monomials
 class RecurrentOptState(NamedTuple):
     """What the gradient M-step carries across EM iterations: Adam's state, a step-size
     multiplier (halved when the monotone guard rejects the steps, doubled back towards 1 when it
-    accepts) and the key that draws each iteration's mini-batches."""
+    accepts), the key that draws each iteration's mini-batches, and whether the last M-step's
+    steps were accepted (EM does not call a rejected, hence unchanged, estimate converged)."""
 
     adam: object
     step_scale: jax.Array
     key: jax.Array
+    accepted: jax.Array
 
 
 class TransitionStats(NamedTuple):
@@ -232,7 +234,8 @@ class Recurrent:
         return optax.adam(self.learning_rate)
 
     def init_opt(self, params, key):
-        return RecurrentOptState(self._optimizer().init(params), jnp.ones(()), key)
+        return RecurrentOptState(self._optimizer().init(params), jnp.ones(()), key,
+                                 jnp.ones((), bool))
 
     def expected_log_trans(self, params: dict, stats: TransitionStats, inputs):
         """``sum_t sum_ij pairwise[t,i,j] log_trans[t,i,j]`` from :class:`TransitionStats`,
@@ -288,7 +291,7 @@ class Recurrent:
         scale = jnp.where(better, jnp.minimum(1.0, 2.0 * opt_state.step_scale),
                           0.5 * opt_state.step_scale)
         return jax.tree.map(keep, new, params), RecurrentOptState(
-            jax.tree.map(keep, new_adam, opt_state.adam), scale, key)
+            jax.tree.map(keep, new_adam, opt_state.adam), scale, key, better)
 
 
 def minibatches(key, real, num_batches: int, size: int):

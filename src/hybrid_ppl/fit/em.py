@@ -65,7 +65,9 @@ def em_step(spec: RARHMM, d: Design, tol, state: EMState) -> tuple[EMState, jax.
         post, obj = e_step(spec, s.params, d)
         params, opt_state = spec.m_step(s.params, s.opt_state, d, post.smoothed, post.pairwise)
         finite = jnp.isfinite(obj)
-        converged = jnp.abs(obj - s.objective) <= tol * jnp.abs(obj)
+        # a rejected gradient M-step leaves the estimate unchanged: a stall, not convergence
+        accepted = getattr(s.opt_state, "accepted", True)
+        converged = (jnp.abs(obj - s.objective) <= tol * jnp.abs(obj)) & accepted
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(finite, x, y), a, b)  # noqa: E731
         new = EMState(
             params=pick(params, s.prev),
