@@ -26,15 +26,18 @@ Rules, and why (measured on the protocol's data; numbers in the commit adding th
 * **Subset for the hyperparameters**: L-BFGS (optax, zoom line search, ``steps`` iterations from
   ``w = 1, a = 1, n = 0.1``) maximises the tinygp log marginal likelihood of a random subset of
   ``subset = 400`` pairs (the same positions in every split, drawn from ``seed``): on all ~2,500
-  pairs of a split each gradient costs seconds on a CPU. With those hyperparameters the GP is
-  then conditioned on **all** pairs (one ``P x P`` Cholesky per output).
+  pairs of a split each gradient costs over a second per output on a CPU. With those
+  hyperparameters the GP is then conditioned on **all** pairs (one ``P x P`` Cholesky per
+  output).
 
 Forecasts iterate the posterior mean from every start at once, fed the recorded actions. All
 splits are fitted in one compiled program that maps over splits and outputs: on a CPU batching
 the small Choleskies (vmap) was slower than running them one after the other, and a vmapped line
-search runs every problem for the slowest one's trials. LAPACK runs through OpenBLAS: on a shared
-machine set ``OPENBLAS_NUM_THREADS=1`` (a 400 x 400 Cholesky took 0.8 s with two threads on busy
-cores, 2 ms with one).
+search runs every problem for the slowest one's trials. The 24 splits of one task (fit and
+scoring to h = 25) took 50-80 s on the pendulum and 130-180 s on the cart-pole on 2 shared
+cores. LAPACK runs through OpenBLAS: where the cores are oversubscribed set
+``OPENBLAS_NUM_THREADS=1`` (a 400 x 400 Cholesky took 0.8 s with two threads on busy cores, 2 ms
+with one; on a lightly loaded machine two threads were 1.3x faster).
 """
 
 from __future__ import annotations
@@ -250,7 +253,8 @@ class GP:
 
     Attributes:
         subset: pairs ``M`` the hyperparameters are fitted on (all pairs when there are fewer).
-        steps: L-BFGS iterations (converged to ~1e-4 in log marginal per pair after ~20).
+        steps: L-BFGS iterations (the log marginal per pair moved < 1e-3 in the last one in our
+            runs).
         mean: ``"linear"``, ``"constant"`` or ``"delta"``: the fixed mean the GP corrects.
         min_noise: smallest noise variance, a fraction of the residual variance.
     """
