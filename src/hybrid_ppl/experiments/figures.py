@@ -69,7 +69,7 @@ def write_all(directory, test: str = "test") -> list[Path]:
                                  squeeze=False)
         for ax, result in zip(axes[0], results.values(), strict=True):
             plot_task(result, ax, test)
-        axes[0][0].legend(fontsize=6)
+            ax.legend(fontsize=5)  # the best sizes differ per task
         fig.tight_layout()
         written.append(directory / "sysid.png")
         fig.savefig(written[-1], dpi=120)
