@@ -1,7 +1,8 @@
 """Neural baselines on the 24-split protocol: fit wall time, compile time and test NMSE.
 
 One task (env x observation space): 24 splits of 10 rollouts drawn from a pool of 25
-(``hp.envs.splits(25, 10, 24, seed=0)``), test set of 5 fresh rollouts; every size of every
+(``hp.envs.splits(25, 10, 24, seed=0)``), test set of 5 fresh rollouts of 250 steps (the
+seeds of ``hybrid_ppl.experiments.sysid``: pool 0, test 1); every size of every
 family is fitted on all 24 splits in one compiled program (``spec.fit_many``). Prints one row per
 (family, size): fit wall time (including compilation), compile time, steps run (mean over
 splits), test NMSE (mean over splits) at the task's horizons, and the load average.
@@ -58,8 +59,8 @@ def main():
     ap.add_argument("--sizes", nargs="+", type=int, default=None, help="default: the grid")
     ap.add_argument("--set", nargs="*", default=[], help="spec overrides, e.g. num_steps=500")
     ap.add_argument("--splits", type=int, default=24)
-    ap.add_argument("--pool-seed", type=int, default=1)
-    ap.add_argument("--test-seed", type=int, default=2)
+    ap.add_argument("--pool-seed", type=int, default=0)
+    ap.add_argument("--test-seed", type=int, default=1)
     ap.add_argument("--test-rollouts", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0, help="training seed")
     ap.add_argument("--json", default=None)
@@ -69,7 +70,7 @@ def main():
     pool = hp.envs.random_rollouts(args.env, seed=args.pool_seed, num_rollouts=25, num_steps=T,
                                    observation=args.obs)
     test = hp.envs.random_rollouts(args.env, seed=args.test_seed,
-                                   num_rollouts=args.test_rollouts, num_steps=T,
+                                   num_rollouts=args.test_rollouts, num_steps=250,
                                    observation=args.obs)
     idx = hp.envs.splits(25, 10, args.splits, seed=0)
     data = [(pool.obs[i], pool.act[i]) for i in idx]
@@ -77,7 +78,7 @@ def main():
     over = dict(kv.split("=", 1) for kv in args.set)
     over = {k: _value(v) for k, v in over.items()}
     print(f"# {args.env} {args.obs}: {args.splits} splits of 10 x {T}, test {args.test_rollouts}"
-          f" rollouts (seed {args.test_seed}); {platform.machine()}, {os.cpu_count()} cpus, "
+          f" x 250 (seed {args.test_seed}); {platform.machine()}, {os.cpu_count()} cpus, "
           f"jax {jax.__version__}; overrides {over}")
     cols = "  ".join(f"h={h:<7}" for h in hs)
     print(f"{'family':6} {'size':>4} {'params':>7} {'fit_s':>7} {'compile_s':>9} {'steps':>6}  "

@@ -130,6 +130,24 @@ def test_fit_many_equals_fitting_each_alone():
     assert both[0].history.shape == (3,)
 
 
+def test_sequential_and_vmapped_splits_agree():
+    """split_batch=1 (datasets in sequence) and 0 (all vmapped) train the same nets."""
+    data = [linear_data(2), linear_data(3)]
+    kw = dict(num_steps=30, batch_size=4, window=6, eval_every=10)
+    seq = RNN(4, split_batch=1, **kw).fit_many(data, seed=1)
+    vec = RNN(4, split_batch=0, **kw).fit_many(data, seed=1)
+    for a, b in zip(seq, vec, strict=True):
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5),
+                     a.params, b.params)
+
+
+def test_default_budget_by_width():
+    assert FNN(32).resolved().num_steps == 3000 and FNN(512).resolved().num_steps == 150
+    assert FNN(2048).resolved().num_steps == 150  # beyond the table: its last row
+    assert LSTM(128).resolved().num_steps < LSTM(16).resolved().num_steps
+    assert RNN(64, num_steps=7).resolved() == RNN(64, num_steps=7)
+
+
 def test_no_inputs():
     obs, _ = linear_data(4)
     fit = RNN(4, num_steps=25, batch_size=2, window=8, eval_every=25).fit_many(
@@ -147,6 +165,7 @@ def test_no_inputs():
     (dict(width=4, learning_rate=-1e-3), "learning_rate"),
     (dict(width=4, learning_rate=float("nan")), "learning_rate"),
     (dict(width=4, num_steps=0), "num_steps"), (dict(width=4, heldback=0), "heldback"),
+    (dict(width=4, split_batch=-1), "split_batch"), (dict(width=4, batch_size=0), "batch_size"),
     (dict(width=4, dtype="float16"), "dtype"),
 ])
 def test_spec_validation(kw, name):

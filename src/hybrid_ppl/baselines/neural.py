@@ -1,44 +1,55 @@
 """Neural-network baselines: an MLP one-step map (:class:`FNN`) and recurrent nets (:class:`RNN`,
 :class:`LSTM`) that read ``[x_t, u_t]`` and predict ``x_{t+1}``.
 
-Training (the same for every family; ``spec.fit_many(datasets, seed)``):
+    fits = LSTM(64).fit_many([(obs, act), ...], seed=0)   # obs (N,T,D), act (N,T,U), U may be 0
+    fits[0].forecast(obs, act, 25)  # (N, T, 25, D);  fits[0].nmse(obs, act, [1, 10, 25])
 
-* The last ``heldback`` sequences of each dataset are held back; the others are the training
-  sequences. Inputs ``[x_t, u_t]`` and targets are standardised by their training mean and
-  standard deviation (scale 1 for a constant column, e.g. the ball's zero actions); the
-  statistics are stored in the fit.
-* Adam (cosine-decayed learning rate, global-norm gradient clipping) on the mean squared
-  standardised one-step error. FNN: mini-batches of ``batch_size`` transitions. RNN / LSTM:
-  mini-batches of ``batch_size`` windows of ``window`` consecutive steps at random positions,
-  teacher forced, hidden state zero at the window start.
-* Early stopping: every ``eval_every`` steps the one-step loss on the held-back sequences (RNN /
-  LSTM: whole sequences from a zero state) is computed; the parameters with the best held-back
-  loss so far are kept, and training stops after ``patience`` evaluations without improvement or
-  after ``num_steps`` steps. The fit returns the kept (best) parameters.
-* Every dataset is fitted exactly as it would be alone with the same ``seed`` (same
-  initialisation and mini-batch draws); ``fit_many`` vmaps the whole training loop over the
-  datasets, so one compiled program per (spec, shapes) trains all of them.
-* Targets: ``target="next"`` predicts ``x_{t+1}`` (standardised), ``target="delta"`` the change
-  ``x_{t+1} - x_t``. ``delta`` is better on continuous observations (the trig spaces) but the
-  jump of ``wrap(theta)`` by 2 pi at the bottom of the joint pendulum / cart-pole space turns
-  into huge outlier targets; the defaults were chosen by measurement (see each family).
+Training (every family; ``spec.fit_many(datasets, seed)``):
+
+* Held back: the last ``heldback`` (2) sequences of each dataset; the others train. Inputs
+  ``[x_t, u_t]`` and targets are standardised by their training mean and standard deviation
+  (scale 1 for a constant column, e.g. the ball's zero actions), stored in the fit.
+* Adam with a cosine-decayed learning rate (``learning_rate`` to ``final_lr_fraction`` of it over
+  ``num_steps``) and global-norm gradient clipping, on the mean squared standardised one-step
+  error. FNN: mini-batches of ``batch_size`` (256) transitions. RNN / LSTM: teacher forced on
+  ``batch_size`` (32) windows of ``window`` (12) consecutive steps at random positions, zero
+  hidden state at each window start.
+* Early stopping: every ``eval_every`` (25) steps the one-step loss on the held-back sequences
+  (RNN / LSTM: whole sequences from a zero state) is computed; the parameters with the best
+  held-back loss so far are kept and returned; training stops after ``patience`` (20)
+  evaluations without improvement, or after ``num_steps``.
+* Targets: ``"delta"`` (default) predicts the change ``x_{t+1} - x_t``, ``"next"`` ``x_{t+1}``
+  itself. Measured on the 24-split protocol (benchmarks/bench_baselines.py) delta was better
+  for every family on pendulum joint and trig and on cart-pole joint (h = 1 to 25), even though
+  the jump of ``wrap(theta)`` by 2 pi makes rare outlier targets in the joint spaces.
+* The budget fits the study on a 2-core CPU (all 24 splits of one task, every size, including
+  compilation: FNN grid ~1.5 min, RNN ~3.5 min, LSTM ~4.5 min): ``num_steps=None`` takes the
+  family's steps for the width (``_STEPS``), fewer for the large widths, whose steps cost most.
+  Short windows (12 x 32) gave better forecasts than 50 x 16 at the same cost (the observations
+  are the full state, so long memory is not needed).
+* Every dataset is fitted exactly as alone with the same ``seed`` (same host-drawn initial
+  parameters, flax's default initialisers, and mini-batch draws). ``fit_many`` is one compiled
+  program per (spec, shapes): the whole training loop is vmapped over groups of ``split_batch``
+  datasets (0: all at once, the FNN default) and the groups run in sequence (``lax.map``). The
+  recurrent nets default to ``split_batch=1``: XLA:CPU's batched matmuls made vmapped recurrent
+  training 1.3-1.9x slower than the datasets in sequence at widths >= 32.
 
 Forecasts follow :mod:`hybrid_ppl.baselines`: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start
-t, fed the true ``u_t .. u_{t+h-1}``. FNN iterates its one-step map from the true ``x_t``. RNN /
-LSTM run once over the observed sequence (the hidden state after ``(x_0, u_0) .. (x_t, u_t)``
-predicts ``x_{t+1}``), then from every start's (hidden state, prediction) feed their own
-predictions with the true actions, all starts at once.
+t, fed the true ``u_t .. u_{t+h-1}``; NaN past the end. FNN iterates its one-step map from the
+true ``x_t``. RNN / LSTM run once over the observed sequence (the hidden state after ``(x_0,
+u_0) .. (x_t, u_t)`` predicts ``x_{t+1}``), then from every start's (hidden state, prediction)
+feed back their own predictions with the true actions, all starts at once.
 
-Training and forecasts run in ``dtype`` (float32 by default: on CPU about twice as fast as float64
-and far more precise than the errors being measured); data and outputs are float64.
+Training and forecasts run in ``dtype`` (float32 by default: 2.3-2.7x faster than float64 on
+this CPU, and far more precise than the errors measured); data in and forecasts out are float64.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -142,13 +153,19 @@ def _next(target: str, norm: _Norm, x, y):
 # ---- specs ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _Spec:
-    """Sizes and training budget shared by every family (see the module docstring)."""
+    """Sizes and training budget shared by every family (see the module docstring).
+    ``num_steps=None``: the family's default for this width (:meth:`resolved`).
+    ``split_batch``: datasets vmapped together in :meth:`fit_many` (0: all)."""
+
+    # (largest width, num_steps): the default number of optimiser steps by width
+    _STEPS: ClassVar[tuple[tuple[int, int], ...]] = ((10**9, 1000),)
 
     width: int
     layers: int = 2
     target: str = "delta"
-    num_steps: int = 2000
+    num_steps: int | None = None
     batch_size: int = 256
+    split_batch: int = 0
     learning_rate: float = 3e-3
     final_lr_fraction: float = 0.05
     clip_norm: float = 1.0
@@ -158,10 +175,13 @@ class _Spec:
     dtype: str = "float32"
 
     def __post_init__(self):
-        for name in ("width", "layers", "num_steps", "batch_size", "eval_every", "patience",
-                     "heldback"):
+        for name in ("width", "layers", "batch_size", "eval_every", "patience", "heldback"):
             if not is_int(getattr(self, name), 1):
                 raise ValueError(f"{name}: expected a positive int, got {getattr(self, name)!r}")
+        if self.num_steps is not None and not is_int(self.num_steps, 1):
+            raise ValueError(f"num_steps: expected a positive int or None, got {self.num_steps!r}")
+        if not is_int(self.split_batch, 0):
+            raise ValueError(f"split_batch: expected a non-negative int, got {self.split_batch!r}")
         for name in ("learning_rate", "clip_norm"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
@@ -174,6 +194,14 @@ class _Spec:
             raise ValueError(f"target: expected 'next' or 'delta', got {self.target!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype: expected 'float32' or 'float64', got {self.dtype!r}")
+
+    def resolved(self):
+        """This spec with ``num_steps=None`` replaced by the family's default for ``width`` (the
+        first row of ``_STEPS`` whose largest width is >= ``width``, else the last row)."""
+        if self.num_steps is not None:
+            return self
+        row = next((r for r in self._STEPS if self.width <= r[0]), self._STEPS[-1])
+        return replace(self, num_steps=row[1])
 
     @property
     def _dtype(self):
@@ -192,27 +220,29 @@ class _Spec:
             raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
         obs, act = _check_datasets(datasets)
         N, T, _ = obs.shape[1:]
+        spec = self.resolved()
         if N <= self.heldback:
             raise ValueError(f"datasets: each dataset needs more than heldback={self.heldback} "
                              f"sequences (training ones besides the held-back), got {N}")
         if T < 2:
             raise ValueError(f"datasets: sequences need at least 2 steps, got T={T}")
         dt, rng = self._dtype, np.random.default_rng(seed)
-        params = _init_params(self, obs.shape[-1], act.shape[-1], rng)
-        draws = _schedule(self, N - self.heldback, T, rng)
-        params, norm, hist = _fit_vmapped(self, jnp.asarray(obs, dt), jnp.asarray(act, dt),
-                                          params, draws)
+        params = _init_params(spec, obs.shape[-1], act.shape[-1], rng)
+        draws = _schedule(spec, N - self.heldback, T, rng)
+        params, norm, hist = _fit_splits(spec, jnp.asarray(obs, dt), jnp.asarray(act, dt),
+                                         params, draws)
         params, norm, hist = jax.device_get((params, norm, hist))
-        return [NeuralFit(self, jax.tree.map(lambda a, i=i: a[i], params),
+        return [NeuralFit(spec, jax.tree.map(lambda a, i=i: a[i], params),
                           jax.tree.map(lambda a, i=i: a[i], norm), hist[i], obs.shape[-1],
                           act.shape[-1]) for i in range(obs.shape[0])]
 
 
 @dataclass(frozen=True)
 class FNN(_Spec):
-    """MLP one-step map ``[x_t, u_t] -> x_{t+1}``: ``layers`` hidden layers of ``width``.
+    """MLP one-step map ``[x_t, u_t] -> x_{t+1}``: ``layers`` hidden layers of ``width`` with
+    ``activation`` (relu: better than tanh / gelu at h = 10 and 25 on pendulum trig)."""
 
-    Defaults chosen by measurement (benchmarks/bench_baselines.py): ``target="delta"``."""
+    _STEPS: ClassVar = ((32, 3000), (64, 2000), (128, 1000), (256, 400), (512, 150))
 
     activation: str = "relu"
 
@@ -232,15 +262,16 @@ class _Recurrent(_Spec):
     ``x_{t+1}`` through a linear readout. Trained on windows of ``window`` steps
     (``min(window, T-1)``)."""
 
-    batch_size: int = 16
-    window: int = 50
+    batch_size: int = 32
+    split_batch: int = 1
+    window: int = 12
 
     def __post_init__(self):
         super().__post_init__()
         if not is_int(self.window, 1):
             raise ValueError(f"window: expected a positive int, got {self.window!r}")
 
-    _cell = "simple"
+    _cell: ClassVar[str] = "simple"
 
     def _module(self, out: int):
         return _Stacked(self._cell, self.width, self.layers, out, self._dtype)
@@ -253,14 +284,16 @@ class _Recurrent(_Spec):
 class RNN(_Recurrent):
     """Elman RNN (``flax.linen.SimpleCell``, tanh) with ``layers`` stacked cells of ``width``."""
 
-    _cell = "simple"
+    _STEPS: ClassVar = ((32, 3000), (64, 2000), (128, 1000), (256, 150))
+    _cell: ClassVar[str] = "simple"
 
 
 @dataclass(frozen=True)
 class LSTM(_Recurrent):
     """LSTM (``flax.linen.OptimizedLSTMCell``) with ``layers`` stacked cells of ``width``."""
 
-    _cell = "lstm"
+    _STEPS: ClassVar = ((16, 3000), (32, 2000), (64, 1000), (128, 300))
+    _cell: ClassVar[str] = "lstm"
 
 
 # ---- training ------------------------------------------------------------------------------
@@ -336,7 +369,7 @@ def _fit_one(spec: _Spec, obs, act, params, draws):
     norm = _norm(spec, tr_obs, tr_act)
     net = spec._module(D)
     if isinstance(spec, FNN):
-        x, u = tr_obs[:, :-1].reshape(-1, D), tr_act[:, :-1].reshape(-1, U)
+        x, u = tr_obs[:, :-1].reshape(-1, D), tr_act[:, :-1].reshape(n_tr * (T - 1), U)
         y = _targets(spec.target, tr_obs).reshape(-1, D)
 
         def loss(p, i):
@@ -381,10 +414,17 @@ def _fit_one(spec: _Spec, obs, act, params, draws):
 
 
 @partial(jax.jit, static_argnames="spec")
-def _fit_vmapped(spec: _Spec, obs, act, params, draws):
-    """``_fit_one`` vmapped over datasets ``obs (S,N,T,D)``, ``act (S,N,T,U)`` (the initial
-    ``params`` and the ``draws`` are shared)."""
-    return jax.vmap(partial(_fit_one, spec), (0, 0, None, None))(obs, act, params, draws)
+def _fit_splits(spec: _Spec, obs, act, params, draws):
+    """``_fit_one`` on every dataset of ``obs (S,N,T,D)``, ``act (S,N,T,U)`` (the initial
+    ``params`` and the ``draws`` are shared): vmapped over groups of ``split_batch`` datasets,
+    the groups in sequence (``lax.map``), all in one program."""
+    def one(oa):
+        return _fit_one(spec, *oa, params, draws)
+
+    if spec.split_batch == 0 or spec.split_batch >= obs.shape[0]:
+        return jax.vmap(one)((obs, act))
+    return jax.lax.map(one, (obs, act), batch_size=spec.split_batch if spec.split_batch > 1
+                       else None)
 
 
 # ---- forecasting ---------------------------------------------------------------------------
