@@ -33,7 +33,7 @@ def plot_task(result: dict, ax, test: str = "test") -> None:
     for model, e in sorted(sysid.best(result, test).items(), key=lambda kv: ORDER.index(kv[0])):
         hs = [int(h) for h in e[test]]
         mean = np.maximum([e[test][str(h)]["mean"] for h in hs], FLOOR)
-        ax.plot(hs, mean, "o-", color=COLORS[model], label=f"{model} ({e['size']})", ms=4)
+        ax.plot(hs, mean, "o-", color=COLORS[model], label=_label(e), ms=4)
     if ref:
         hs = sorted(int(h) for h in ref)
         ax.plot(hs, np.maximum([ref[str(h)] for h in hs], FLOOR), "--", color=COLORS["rAR-HMM"],
@@ -79,6 +79,11 @@ def write_all(directory, test: str = "test") -> list[Path]:
     return written
 
 
+def _label(e: dict) -> str:
+    """``"FNN (64)"``; the GP has one configuration, no size."""
+    return e["model"] if e["model"] == "GP" else f"{e['model']} ({e['size']})"
+
+
 def _fmt(x) -> str:
     return "—" if x is None else ("0" if x == 0 else f"{x:.2g}")
 
@@ -107,7 +112,7 @@ def table(results: dict) -> str:
                 s = e["test"].get(h)
                 ours = "—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})"
                 cells += [ours, _fmt(ref["nmse"].get(task, {}).get(model, {}).get(h))]
-            lines.append(f"| {model} ({e['size']}) | {e['num_params']} "
+            lines.append(f"| {_label(e)} | {e['num_params']} "
                          f"({p.get('total', '—')}) | " + " | ".join(cells) + " |")
         short = sysid.best(result, "test100").get("rAR-HMM")
         if short:
@@ -115,7 +120,7 @@ def table(results: dict) -> str:
             for h in hs:
                 s = short["test100"].get(h)
                 cells += ["—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})", ""]
-            lines.append(f"| rAR-HMM ({short['size']}), 100-step test rollouts | "
+            lines.append(f"| {_label(short)}, 100-step test rollouts | "
                          f"{short['num_params']} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
