@@ -12,8 +12,8 @@ Training (every family; ``spec.fit_many(datasets, seed)``):
 * Adam with a cosine-decayed learning rate (``learning_rate`` to ``final_lr_fraction`` of it over
   ``num_steps``) and global-norm gradient clipping, on the mean squared standardised one-step
   error. FNN: mini-batches of ``batch_size`` (256) transitions. RNN / LSTM: teacher forced on
-  ``batch_size`` (32) windows of ``window`` (12) consecutive steps at random positions, zero
-  hidden state at each window start.
+  ``batch_size`` windows of ``window`` consecutive steps (RNN 32 x 12, LSTM 16 x 25) at random
+  positions, zero hidden state at each window start.
 * Early stopping: every ``eval_every`` (25) steps the one-step loss on the held-back sequences
   (RNN / LSTM: whole sequences from a zero state) is computed; the parameters with the best
   held-back loss so far are kept and returned; training stops after ``patience`` (20)
@@ -25,8 +25,10 @@ Training (every family; ``spec.fit_many(datasets, seed)``):
 * The budget fits the study on a 2-core CPU (all 24 splits of one task, every size, including
   compilation: FNN grid ~1.5 min, RNN ~3.5 min, LSTM ~4.5 min): ``num_steps=None`` takes the
   family's steps for the width (``_STEPS``), fewer for the large widths, whose steps cost most.
-  Short windows (12 x 32) gave better forecasts than 50 x 16 at the same cost (the observations
-  are the full state, so long memory is not needed).
+  Short windows (12 or 25 steps, more steps of training) gave better forecasts than 50 x 16 at
+  the same cost on the trig spaces (the observations are the full state); on pendulum joint
+  the LSTM gains from longer windows (h = 25: 0.65 / 0.58 / 0.54 with 12 / 25 / 50 steps, the
+  last at 3x the time).
 * Every dataset is fitted exactly as alone with the same ``seed`` (same host-drawn initial
   parameters, flax's default initialisers, and mini-batch draws). ``fit_many`` is one compiled
   program per (spec, shapes): the whole training loop is vmapped over groups of ``split_batch``
@@ -47,7 +49,7 @@ this CPU, and far more precise than the errors measured); data in and forecasts 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Any, ClassVar, NamedTuple
 
@@ -290,10 +292,14 @@ class RNN(_Recurrent):
 
 @dataclass(frozen=True)
 class LSTM(_Recurrent):
-    """LSTM (``flax.linen.OptimizedLSTMCell``) with ``layers`` stacked cells of ``width``."""
+    """LSTM (``flax.linen.OptimizedLSTMCell``) with ``layers`` stacked cells of ``width``.
+    Windows of 25 x 16: as good as 12 x 32 on the trig spaces and better on pendulum joint."""
 
-    _STEPS: ClassVar = ((16, 3000), (32, 2000), (64, 1000), (128, 300))
+    _STEPS: ClassVar = ((16, 3000), (32, 2000), (64, 800), (128, 250))
     _cell: ClassVar[str] = "lstm"
+
+    batch_size: int = 16
+    window: int = 25
 
 
 # ---- training ------------------------------------------------------------------------------
@@ -488,9 +494,9 @@ class NeuralFit:
     statistics), ``history`` (held-back loss per evaluation, NaN after the stop), sizes."""
 
     spec: _Spec
-    params: Any
-    norm: _Norm
-    history: np.ndarray
+    params: Any = field(repr=False)
+    norm: _Norm = field(repr=False)
+    history: np.ndarray = field(repr=False)
     obs_dim: int
     act_dim: int
 
