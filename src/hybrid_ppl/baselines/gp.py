@@ -49,12 +49,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from tinygp import GaussianProcess, kernels, transforms
 
 from .. import forecast as _forecast
 from ..config import require_x64
 from ..data import is_int
+from ..optim import lbfgs_step
 
 MEANS = ("linear", "constant", "delta")
 
@@ -124,15 +124,7 @@ def fit_hyper(X, y, steps: int, min_noise: float):
     M, F = X.shape
     raw0 = Hyper(jnp.zeros(F), jnp.zeros(()), jnp.log(jnp.asarray(0.1)))
     loss = lambda raw: -log_marginal(constrain(raw, min_noise), X, y) / M  # noqa: E731
-    opt = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(loss)
-
-    def step(carry, _):
-        raw, state = carry
-        value, grad = value_and_grad(raw, state=state)
-        updates, state = opt.update(grad, state, raw, value=value, grad=grad, value_fn=loss)
-        return (optax.apply_updates(raw, updates), state), -value
-
+    opt, step = lbfgs_step(loss)
     (raw, _), hist = jax.lax.scan(step, (raw0, opt.init(raw0)), None, length=steps)
     return constrain(raw, min_noise), hist
 

@@ -9,13 +9,13 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 from numpyro.infer.util import log_density
 from tqdm import tqdm
 
 from ..model import RARHMM, Design
+from ..optim import lbfgs_step
 
 
 def site_transforms(spec: RARHMM, params: dict) -> dict:
@@ -40,15 +40,7 @@ def run_map(spec: RARHMM, d: Design, init_params: dict, *, num_steps: int = 500,
         return -log_density(spec.model, args, {}, constrain(u))[0]
 
     u = {k: transforms[k].inv(v) for k, v in init_params.items() if k in transforms}
-    opt = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(loss)
-
-    def step(carry, _):
-        u, s = carry
-        value, grad = value_and_grad(u, state=s)
-        updates, s = opt.update(grad, s, u, value=value, grad=grad, value_fn=loss)
-        return (optax.apply_updates(u, updates), s), -value
-
+    opt, step = lbfgs_step(loss)
     run_chunk = jax.jit(lambda c: jax.lax.scan(step, c, None, length=chunk))
     carry = (u, opt.init(u))
     history = []
