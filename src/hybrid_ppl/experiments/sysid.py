@@ -297,7 +297,10 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
         if bar is not None:
             bar.set_description(f"{t} {LABELS[m]} {s}")
         if t not in data:
-            data = {t: task_data(t, protocol)}  # one task's data in memory at a time
+            # one task's data and compiled programs at a time: a process holding every task's
+            # programs can exhaust the kernel's memory-map limit (LLVM "Cannot allocate memory")
+            jax.clear_caches()
+            data = {t: task_data(t, protocol)}
         results[t]["entries"][key] = run_entry(t, m, s, protocol, data[t])
         _write(out / f"{t}.json", results[t])
         if bar is not None:
