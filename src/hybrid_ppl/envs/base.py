@@ -110,3 +110,17 @@ def check_params(system, params):
             f"params must be a {system.NAME}.Params instance, got {type(params).__name__}"
         )
     return params
+
+
+def upright(system, states, window: int = 100, tol_deg: float = 15.0):
+    """Swing-up success per rollout: ``|wrap(th)| < tol_deg`` at every one of the last ``window``
+    steps. ``states (..., T, S)`` -> bool ``(...)``; the system needs an ``ANGLE_INDEX``."""
+    if not hasattr(system, "ANGLE_INDEX"):
+        raise ValueError(f"system {system.NAME} has no pole angle (ANGLE_INDEX)")
+    states = jnp.asarray(states)
+    if states.ndim < 2 or states.shape[-1] != system.STATE_DIM or states.shape[-2] < window:
+        raise ValueError(
+            f"states must have shape (..., T >= {window}, {system.STATE_DIM}), got {states.shape}"
+        )
+    th = states[..., -window:, system.ANGLE_INDEX]
+    return jnp.all(jnp.abs(wrap(th)) < jnp.deg2rad(tol_deg), axis=-1)

@@ -21,6 +21,7 @@ ACT_DIM = 1
 OBS_DIMS = {"joint": 2, "trig": 3}
 INITS = ("global", "local")
 NUM_STEPS = 250
+ANGLE_INDEX = 0  # th in the state (upright at 0)
 
 
 @jax.tree_util.register_dataclass
