@@ -17,6 +17,7 @@ from hybrid_ppl.components import (  # noqa: E402
     Stationary,
 )
 from hybrid_ppl.fit import FitResult, fit_em, fit_em_many, fit_map  # noqa: E402
+from hybrid_ppl.control import HybridController  # noqa: E402
 from hybrid_ppl.model import ARHMM, RARHMM  # noqa: E402
 
 transitions = components.transitions
@@ -25,7 +26,8 @@ controls = components.controls
 
 __version__ = "0.1.0"
 __all__ = [
-    "ARHMM", "AutoRegressive", "FitResult", "GaussianRegression", "InitialState",
+    "ARHMM", "AutoRegressive", "FitResult", "GaussianRegression", "HybridController",
+    "InitialState",
     "LinearFeedback", "RARHMM", "Recurrent", "Stationary", "components", "controls", "dynamics",
     "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map",
     "inference", "require_x64", "transitions",

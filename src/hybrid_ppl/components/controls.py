@@ -73,3 +73,14 @@ class LinearFeedback:
 
     def m_step(self, weights, G, act) -> dict:
         return self.prior.m_step(_PREFIX, weights, G, act)
+
+    def matrices(self, params: dict, obs_dim: int) -> dict:
+        """Named blocks of ``u = K phi(x_t) + sum_m H_m x_{t-m} + k``: ``K (K, U, P)`` on the
+        features ``phi`` (P = D for degree 1), ``H (K, M, U, D)``, ``k (K, U)``, ``Sigma (K, U,
+        U)``."""
+        W = params["ctrl_weights"]
+        P, M, D = self.num_features(obs_dim) - obs_dim * self.lags - int(self.affine), \
+            self.lags, obs_dim
+        H = W[..., P : P + M * D].reshape(W.shape[:2] + (M, D)).transpose(0, 2, 1, 3)
+        k = W[..., -1] if self.affine else jnp.zeros(W.shape[:2])
+        return {"K": W[..., :P], "H": H, "k": k, "Sigma": self.covariance(params)}

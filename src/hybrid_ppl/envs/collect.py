@@ -11,6 +11,8 @@ is the observation ``(D,)`` (``feed="obs"``, default) or the raw state ``(S,)``
 (``feed="state"``), ``t`` an int32 time index and ``key`` a fresh key per step. They are vmapped
 over rollouts and jitted; the compilation is reused for the same function object, so pass
 changing parameters (gains, network weights) as ``policy_args``: ``policy(key, x, t, *args)``.
+A policy with memory (a belief, a history window) is ``policy(key, x, t, carry, *args) -> (action,
+carry)`` with the initial ``carry`` passed as ``policy_state``.
 
 Seeds: rollout ``i`` of a dataset seeded ``s`` uses key ``fold_in(key(s), i)`` (so the first ``n``
 rollouts do not depend on ``num_rollouts``, and ``JaxEnv.reset(seed=s)`` replays rollout 0).
@@ -33,12 +35,15 @@ _EXPLORE = "uniform"
 
 
 def simulate(system, params, key, policy, num_steps: int, *, observation: str = "joint",
-             init: str = "global", init_state=None, feed: str = "obs", policy_args=()):
+             init: str = "global", init_state=None, feed: str = "obs", policy_args=(),
+             policy_state=None):
     """One rollout as a pure JAX function (jit / vmap / grad it freely).
 
     Args:
         system: a system module; params: its ``Params``; key: the rollout's key.
-        policy: ``policy(key, x, t, *policy_args) -> (U,)``; num_steps: ``T`` (static).
+        policy: ``policy(key, x, t, *policy_args) -> (U,)``, or with ``policy_state`` (the
+            initial carry of a policy with memory) ``policy(key, x, t, carry, *policy_args) ->
+            ((U,), carry)``; num_steps: ``T`` (static).
         init_state: optional ``(S,)`` initial state (else ``system.reset(..., init)``).
 
     Returns:
@@ -47,19 +52,26 @@ def simulate(system, params, key, policy, num_steps: int, *, observation: str = 
     k_reset, k_steps = base.split_episode_key(key)
     x0 = system.reset(k_reset, params, init) if init_state is None else init_state
 
-    def body(x, t):
+    def body(carry, t):
+        x, memory = carry
         k_policy, k_noise = base.step_keys(k_steps, t)
         o = system.observe(x, observation)
-        u = base.clip_action(params, policy(k_policy, o if feed == "obs" else x, t, *policy_args))
-        return base.noisy_step(system, params, k_noise, x, u), (x, o, u)
+        fed = o if feed == "obs" else x
+        if policy_state is None:
+            u = policy(k_policy, fed, t, *policy_args)
+        else:
+            u, memory = policy(k_policy, fed, t, memory, *policy_args)
+        u = base.clip_action(params, u)
+        return (base.noisy_step(system, params, k_noise, x, u), memory), (x, o, u)
 
-    _, (states, obs, act) = jax.lax.scan(body, x0, jnp.arange(num_steps, dtype=jnp.int32))
+    _, (states, obs, act) = jax.lax.scan(body, (x0, policy_state),
+                                         jnp.arange(num_steps, dtype=jnp.int32))
     return states, obs, act
 
 
 @partial(jax.jit, static_argnames=("system", "policy", "num_steps", "observation", "init", "feed"))
 def _batch(system, policy, num_steps, observation, init, feed, params, keys, init_states,
-           actions, policy_args):
+           actions, policy_args, policy_state=None):
     def one(key, x0, acts):
         if policy == _EXPLORE:
             def pol(k, x, t):
@@ -71,9 +83,11 @@ def _batch(system, policy, num_steps, observation, init, feed, params, keys, ini
                 return acts[t]
         else:
             pol = policy
+        own = pol is policy
         return simulate(system, params, key, pol, num_steps, observation=observation,
                         init=init, init_state=x0, feed=feed,
-                        policy_args=policy_args if pol is policy else ())
+                        policy_args=policy_args if own else (),
+                        policy_state=policy_state if own else None)
 
     return jax.vmap(one)(keys, init_states, actions)
 
@@ -83,7 +97,7 @@ def _meta_value(x):
 
 
 def _collect(env, seed, num_rollouts, num_steps, *, observation, init, params, init_state,
-             feed, policy, actions, policy_name, policy_args=()) -> "Dataset":
+             feed, policy, actions, policy_name, policy_args=(), policy_state=None) -> "Dataset":
     from hybrid_ppl.envs import get_system
 
     base.ensure_x64()
@@ -108,7 +122,7 @@ def _collect(env, seed, num_rollouts, num_steps, *, observation, init, params, i
         init_state = jnp.asarray(init_state)
     keys = jax.vmap(lambda i: base.episode_key(key0, i))(jnp.arange(num_rollouts))
     states, obs, act = _batch(system, policy, num_steps, observation, init, feed, params, keys,
-                              init_state, actions, tuple(policy_args))
+                              init_state, actions, tuple(policy_args), policy_state)
     meta = {
         "env": system.NAME,
         "env_id": system.ENV_ID,
@@ -152,12 +166,14 @@ def random_rollouts(env, seed, num_rollouts: int = 25, num_steps: int | None = N
 
 def rollout(env, policy, seed, num_rollouts: int, num_steps: int | None = None, *,
             observation: str = "joint", init: str = "global", params=None, init_state=None,
-            feed: str = "obs", policy_args=()) -> "Dataset":
+            feed: str = "obs", policy_args=(), policy_state=None) -> "Dataset":
     """Closed-loop rollouts of ``policy(key, x, t, *policy_args) -> (U,)``.
 
     ``x`` is the observation (``feed="obs"``) or the raw state (``feed="state"``); the other
     arguments are those of :func:`random_rollouts`. ``policy_args`` (a tuple of arrays / pytrees,
-    shared by all rollouts) are traced, so new values do not recompile.
+    shared by all rollouts) are traced, so new values do not recompile. A policy with memory
+    takes its carry after ``t`` and returns ``(action, carry)``; ``policy_state`` is the carry
+    every rollout starts from (e.g. :meth:`hybrid_ppl.HybridController.init`).
     """
     if not callable(policy):
         raise ValueError(f"policy must be callable policy(key, x, t), got {type(policy).__name__}")
@@ -166,7 +182,8 @@ def rollout(env, policy, seed, num_rollouts: int, num_steps: int | None = None, 
     name = getattr(policy, "__qualname__", type(policy).__name__)
     return _collect(env, seed, num_rollouts, num_steps, observation=observation, init=init,
                     params=params, init_state=init_state, feed=feed, policy=policy,
-                    actions=None, policy_name=name, policy_args=policy_args)
+                    actions=None, policy_name=name, policy_args=policy_args,
+                    policy_state=policy_state)
 
 
 def open_loop(env, actions, seed, *, observation: str = "joint", init: str = "global",

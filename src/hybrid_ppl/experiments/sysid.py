@@ -13,11 +13,8 @@ the timings aside, writes the same file.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import os
-import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,8 +26,8 @@ from .. import envs
 from ..components import Neural
 from ..config import require_x64
 from ..model import ARHMM, RARHMM
+from .records import compile_seconds, load, machine, versions, write_json
 
-_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 MODELS = ("rarhmm", "arhmm", "fnn", "rnn", "lstm", "gp")
 LABELS = {"rarhmm": "rAR-HMM", "arhmm": "AR-HMM", "fnn": "FNN", "rnn": "RNN", "lstm": "LSTM",
           "gp": "GP"}
@@ -148,23 +145,6 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
     raise ValueError(f"models: unknown model {model!r}; expected some of {MODELS}")
 
 
-@contextlib.contextmanager
-def compile_seconds():
-    """Seconds XLA spent compiling inside the block: ``with compile_seconds() as c: ...;
-    c[0]``."""
-    total = [0.0]
-
-    def listen(event, duration, **kw):
-        if event == _COMPILE_EVENT:
-            total[0] += duration
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        yield total
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-
-
 def _summary(values, higher_is_better: bool = False) -> dict:
     v = np.asarray(values, float)
     return {"mean": float(np.mean(v)), "std": float(np.std(v)), "median": float(np.median(v)),
@@ -212,22 +192,6 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
 
 
 # ---- storage ---------------------------------------------------------------------------------
-def _machine() -> dict:
-    return {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-            "platform": platform.platform(), "python": platform.python_version()}
-
-
-def _versions() -> dict:
-    from importlib.metadata import version
-    out = {}
-    for name in ("hybrid-ppl", "jax", "numpyro", "flax", "optax", "tinygp", "numpy"):
-        try:
-            out[name] = version(name)
-        except Exception:  # not installed
-            out[name] = None
-    return out
-
-
 def _protocol_dict(protocol: Protocol, task: str) -> dict:
     d = dataclasses.asdict(protocol)
     d["grids"] = {m: list(protocol.sizes(m, task)) for m in MODELS}
@@ -236,15 +200,8 @@ def _protocol_dict(protocol: Protocol, task: str) -> dict:
     return json.loads(json.dumps(d))
 
 
-def load(path) -> dict:
-    with open(path) as fh:
-        return json.load(fh)
-
-
 def _write(path: Path, result: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, path)
+    write_json(path, result)
     rows = ["task,model,size,num_params,test,horizon,mean,std,median,worst,fit_seconds"]
     for e in result["entries"].values():
         for k in ("test", "test100"):
@@ -281,8 +238,8 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
                                  "fresh=True (--fresh) to overwrite it or choose another out")
             results[t] = old
         else:
-            results[t] = {"task": t, "protocol": proto, "machine": _machine(),
-                          "versions": _versions(), "entries": {}}
+            results[t] = {"task": t, "protocol": proto, "machine": machine(),
+                          "versions": versions(), "entries": {}}
     bar = None
     if progress:
         from tqdm.auto import tqdm

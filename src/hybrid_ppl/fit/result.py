@@ -152,6 +152,14 @@ class FitResult:
             "cov": np.asarray(self.spec.dynamics.covariance(self.params))
         }
 
+    def controllers(self) -> dict:
+        """The closed-loop model's local controllers ``u = K phi(x_t) + sum_m H_m x_{t-m} + k``:
+        ``K (K, U, P)``, ``H (K, M, U, D)``, ``k (K, U)``, ``Sigma (K, U, U)``."""
+        if self.spec.controls is None:
+            raise ValueError("controllers: this model is open loop (spec.controls is None)")
+        out = self.spec.controls.matrices(self.params, self.spec.obs_dim)
+        return {k: np.asarray(v) for k, v in out.items()}
+
     def save(self, path) -> None:
         """npz with every parameter (bit-exact), the history and the spec as JSON."""
         arrays = {f"param:{k}": np.asarray(v) for k, v in self.params.items()}

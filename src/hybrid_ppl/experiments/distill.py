@@ -1,0 +1,253 @@
+"""Policy distillation: an expert's demonstrations compressed into a hybrid controller.
+
+Per (system, expert): the expert's noisy demonstrations from the hanging-down reset
+(:data:`hybrid_ppl.experts.DEMOS`; stored under ``<out>/demos/`` and regenerated from the expert
+when missing, which needs the ``[experts]`` extra), the closed-loop rAR-HMM fitted by EM on
+``(x, u)`` jointly in the trig observation for each controller family, and
+:class:`~hybrid_ppl.HybridController` evaluated on fresh rollouts from the same reset with the
+process noise: success (:func:`hybrid_ppl.envs.base.upright`) with a Wilson interval, parameter
+counts of expert and hybrid policy, controller step latency. Results go to
+``<out>/<system>-<expert>.json``, one entry per controller family, written as each finishes (a
+rerun resumes).
+
+    from hybrid_ppl.experiments import distill
+    distill.run(["pendulum"], ["sac"], distill.QUICK, "results/distill-quick")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import envs
+from ..components import LinearFeedback, Neural
+from ..config import require_x64
+from ..control import HybridController
+from ..envs import base
+from ..experts import DEMOS, EXPERTS, SYSTEMS
+from ..model import RARHMM
+from .records import compile_seconds, load, machine, versions, write_json
+
+#: The paper's three controller families (its main result uses "ar1").
+FAMILIES = {
+    "linear": LinearFeedback(degree=1, lags=0),
+    "polynomial": LinearFeedback(degree=2, lags=0),
+    "ar1": LinearFeedback(degree=1, lags=1),
+}
+LABELS = {"linear": "linear feedback", "polynomial": "polynomial (degree 2)",
+          "ar1": "1-step auto-regressive"}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Budgets of a distillation study. ``num_demos`` of the stored demonstrations are used;
+    evaluation rollouts are ``eval_steps`` long from the hanging-down reset, seeded
+    ``eval_seed`` (the demonstrations use :data:`~hybrid_ppl.experts.DEMOS`' seed 0)."""
+
+    num_states: int = 5
+    hidden: int = 24
+    observation: str = "trig"
+    num_demos: int = 50
+    em_iters: int = 100
+    restarts: int = 1
+    fit_seed: int = 0
+    num_eval: int = 50
+    eval_steps: int = 750
+    eval_seed: int = 1
+    choice: str = "mode"
+    families: tuple[str, ...] = tuple(FAMILIES)
+
+
+FULL = Protocol()
+QUICK = Protocol(num_demos=20, em_iters=40, num_eval=20, families=("ar1",))
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for z = 1.96)."""
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"successes/n: expected 0 <= successes <= n, n >= 1; got "
+                         f"{successes}/{n}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+# ---- demonstrations --------------------------------------------------------------------------
+def _expert(expert: str):
+    return importlib.import_module(f"hybrid_ppl.experts.{expert}")
+
+
+def demonstrations(system: str, expert: str, directory) -> envs.Dataset:
+    """The stored demonstrations ``<directory>/<expert>-<system>.npz``; made by the expert (the
+    ``[experts]`` extra) and stored when missing."""
+    if system not in SYSTEMS:
+        raise ValueError(f"system: expected one of {SYSTEMS}, got {system!r}")
+    if expert not in EXPERTS:
+        raise ValueError(f"expert: expected one of {EXPERTS}, got {expert!r}")
+    path = Path(directory) / f"{expert}-{system}.npz"
+    if not path.exists():
+        try:
+            module = _expert(expert)
+            made = module.demonstrations(system, DEMOS)
+        except ImportError as err:
+            raise RuntimeError(f"{path} is missing and making it needs the expert's library "
+                               f"({err.name}): pip install -e '.[experts]'") from err
+        data = made[0] if isinstance(made, tuple) else made
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data.save(path)
+    return envs.Dataset.load(path)
+
+
+def expert_params(system: str, expert: str, demos: envs.Dataset):
+    """The expert's parameter count: from its demonstrations' metadata, else from its module."""
+    n = demos.meta.get("num_params")
+    if n is None:
+        try:
+            n = _expert(expert).num_params(system)
+        except (ImportError, AttributeError, ValueError, OSError):  # no expert here
+            return None
+    return int(n)
+
+
+def observed(demos: envs.Dataset, system: str, observation: str, num: int):
+    """``(obs (N, T, D), act (N, T, U))`` of the first ``num`` demonstrations in ``observation``
+    (recomputed from the recorded states)."""
+    if num > demos.num_rollouts:
+        raise ValueError(f"num_demos: {num} requested, {demos.num_rollouts} stored")
+    sys_ = envs.get_system(system)
+    obs = np.asarray(sys_.observe(jnp.asarray(demos.state[:num]), observation))
+    return obs, demos.act[:num]
+
+
+# ---- one entry -------------------------------------------------------------------------------
+def spec(system: str, family: str, protocol: Protocol) -> RARHMM:
+    """The closed-loop rAR-HMM of one controller family."""
+    if family not in FAMILIES:
+        raise ValueError(f"family: expected one of {tuple(FAMILIES)}, got {family!r}")
+    sys_ = envs.get_system(system)
+    D = sys_.OBS_DIMS[protocol.observation]
+    return RARHMM(protocol.num_states, D, sys_.ACT_DIM, transitions=Neural((protocol.hidden,)),
+                  controls=FAMILIES[family])
+
+
+def evaluate(ctrl: HybridController, system: str, protocol: Protocol):
+    """Closed-loop rollouts of the controller on the true system: the Dataset and the success
+    flags ``(N,)``."""
+    data = envs.rollout(system, ctrl.policy, protocol.eval_seed, protocol.num_eval,
+                        protocol.eval_steps, observation=protocol.observation, init="local",
+                        policy_args=ctrl.policy_args, policy_state=ctrl.init())
+    return data, np.asarray(base.upright(envs.get_system(system), data.state))
+
+
+def latency(ctrl: HybridController, x, repeats: int = 5, steps: int = 500) -> dict:
+    """Controller step latency in microseconds: one jitted step called from Python (best of
+    ``repeats`` loops of ``steps``), and the cost per step inside a compiled rollout."""
+    carry = ctrl.init()
+    u, carry = ctrl.step(carry, x)
+    jax.block_until_ready(u)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            u, carry = ctrl.step(carry, x)
+        jax.block_until_ready(u)
+        best = min(best, (time.perf_counter() - t0) / steps)
+    xs = jnp.broadcast_to(jnp.asarray(x), (1, steps, x.shape[-1]))
+    ctrl.trace(xs)  # compile
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        ctrl.trace(xs)
+    in_scan = (time.perf_counter() - t0) / (repeats * steps)
+    return {"python_call_us": best * 1e6, "in_scan_us": in_scan * 1e6}
+
+
+def run_entry(system: str, expert: str, family: str, protocol: Protocol, demos) -> dict:
+    """Fit one controller family on the demonstrations and evaluate it: the stored entry."""
+    obs, act = observed(demos, system, protocol.observation, protocol.num_demos)
+    s = spec(system, family, protocol)
+    t0 = time.perf_counter()
+    with compile_seconds() as c:
+        fit = s.fit(obs, act, num_iters=protocol.em_iters, restarts=protocol.restarts,
+                    seed=protocol.fit_seed, progress=False)
+    fit_s = time.perf_counter() - t0
+    umax = float(envs.get_system(system).Params().umax)
+    ctrl = HybridController(fit, choice=protocol.choice, umax=umax)
+    t1 = time.perf_counter()
+    _, ok = evaluate(ctrl, system, protocol)
+    eval_s = time.perf_counter() - t1
+    k, n = int(ok.sum()), int(ok.size)
+    demo_ok = demos.meta.get("success")
+    return {
+        "family": family, "label": LABELS[family], "num_states": protocol.num_states,
+        "successes": k, "num_eval": n, "success_rate": k / n, "wilson95": list(wilson(k, n)),
+        "success_flags": ok.tolist(),
+        "hybrid_num_params": int(fit.num_params),
+        "controller_num_params": int(sum(np.size(v) for v in fit.controllers().values())),
+        "expert_num_params": expert_params(system, expert, demos),
+        "expert_demo_success": None if demo_ok is None else float(np.mean(demo_ok)),
+        "fit_seconds": fit_s, "fit_compile_seconds": c[0], "eval_seconds": eval_s,
+        "em_iterations": int(len(fit.history)), "converged": bool(fit.converged),
+        "objective": float(fit.objective),
+        "latency": latency(ctrl, obs[0, 0]),
+    }
+
+
+# ---- the study -------------------------------------------------------------------------------
+def run(systems, experts, protocol: Protocol = FULL, out="results/distill",
+        progress: bool = True, fresh: bool = False, demos_dir=None) -> dict:
+    """Run (or resume) the study; returns ``{"<system>-<expert>": result}`` as written to
+    ``out``. Demonstrations come from ``demos_dir`` (default ``<out>/demos``)."""
+    require_x64()
+    for s in systems:
+        if s not in SYSTEMS:
+            raise ValueError(f"systems: unknown system {s!r}; expected some of {SYSTEMS}")
+    for e in experts:
+        if e not in EXPERTS:
+            raise ValueError(f"experts: unknown expert {e!r}; expected some of {EXPERTS}")
+    for f in protocol.families:
+        if f not in FAMILIES:
+            raise ValueError(f"protocol.families: unknown {f!r}; expected {tuple(FAMILIES)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    demos_dir = out / "demos" if demos_dir is None else Path(demos_dir)
+    proto = dataclasses.asdict(protocol)
+    proto["families"] = list(protocol.families)
+    units = [(s, e, f) for s in systems for e in experts for f in protocol.families]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(units), unit="policy")
+    results = {}
+    for s, e, f in units:
+        name = f"{s}-{e}"
+        path = out / f"{name}.json"
+        if name not in results:
+            jax.clear_caches()
+            if path.exists() and not fresh:
+                results[name] = load(path)
+                if results[name]["protocol"] != proto:
+                    raise ValueError(f"out: {path} holds a study with another protocol; pass "
+                                     "fresh=True (--fresh) or choose another out")
+            else:
+                results[name] = {"system": s, "expert": e, "protocol": proto,
+                                 "demos": dataclasses.asdict(DEMOS), "machine": machine(),
+                                 "versions": versions(), "entries": {}}
+        if f not in results[name]["entries"]:
+            if bar is not None:
+                bar.set_description(f"{s} {e} {f}")
+            demos = demonstrations(s, e, demos_dir)
+            results[name]["entries"][f] = run_entry(s, e, f, protocol, demos)
+            write_json(path, results[name])
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return results
