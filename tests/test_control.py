@@ -12,7 +12,7 @@ import pytest
 import hybrid_ppl as hp
 from hybrid_ppl import envs
 from hybrid_ppl.envs import base, pendulum
-from hybrid_ppl.experiments import distill
+from hybrid_ppl.experiments import distill, distill_figures
 
 P = pendulum.Params()
 UMAX = float(P.umax)
@@ -139,8 +139,9 @@ def test_upright_and_wilson():
         distill.wilson(11, 10)
 
 
-TINY = distill.Protocol(num_states=3, hidden=8, num_demos=6, em_iters=3, num_eval=3,
-                        eval_steps=110, families=("ar1",))  # SPEC: its EM program is reused
+# the family and sizes of SPEC, so the runner reuses the fixture's compiled EM program
+TINY = distill.Protocol(num_states=3, hidden=8, num_demos=6, em_iters=3, fit_seeds=(0, 1),
+                        num_eval=3, eval_steps=110, families=("ar1",))
 
 
 def test_distill_runner_end_to_end(tmp_path, demos):
@@ -160,6 +161,14 @@ def test_distill_runner_end_to_end(tmp_path, demos):
         assert 0 <= lo <= e["success_rate"] <= hi <= 1
         assert e["expert_num_params"] == 7 and e["expert_demo_success"] == 1.0
         assert e["latency"]["in_scan_us"] > 0 and e["hybrid_num_params"] > 0
+        assert [r["seed"] for r in e["runs"]] == [0, 1] and e["seed"] in (0, 1)
+        head = max(e["runs"], key=lambda r: r["objective"])
+        assert head["success_flags"] == e["success_flags"]
+        assert e["success_worst_over_seeds"] == min(r["successes"] for r in e["runs"]) / 3
+    assert (out / "fits" / "pendulum-sac-ar1.npz").exists()
+    paths = distill_figures.write_all(out, family="ar1")
+    assert [p.name for p in paths] == ["portraits-pendulum.png", "trajectories.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)
     # 3 regimes x (1 x (3 + 3 + 1) gains + 1 variance): 1-step AR feedback on trig (D = 3)
     assert stored["entries"]["ar1"]["controller_num_params"] == 3 * 8
     # resume: a deleted entry is recomputed identically
@@ -167,7 +176,8 @@ def test_distill_runner_end_to_end(tmp_path, demos):
     (out / "pendulum-sac.json").write_text(json.dumps(stored))
     again = distill.run(["pendulum"], ["sac"], TINY, out, progress=False, demos_dir=demos_dir)
     e1, e0 = again["pendulum-sac"]["entries"]["ar1"], res["pendulum-sac"]["entries"]["ar1"]
-    assert e1["success_flags"] == e0["success_flags"] and e1["objective"] == e0["objective"]
+    for r1, r0 in zip(e1["runs"], e0["runs"], strict=True):
+        assert r1["success_flags"] == r0["success_flags"] and r1["objective"] == r0["objective"]
     with pytest.raises(ValueError, match="protocol"):
         distill.run(["pendulum"], ["sac"], dataclasses.replace(TINY, em_iters=4), out,
                     progress=False, demos_dir=demos_dir)

@@ -1,4 +1,5 @@
-"""Command line: ``hybrid-ppl sysid [--task ...] [--models ...] [--quick] [--out results]``."""
+"""Command line: ``hybrid-ppl sysid [--task ...] [--models ...] [--quick] [--out results]`` and
+``hybrid-ppl distill [--system ...] [--expert ...] [--quick] [--out results]``."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 
 
 def _parser() -> argparse.ArgumentParser:
-    from .experiments import sysid
+    from .experiments import distill, sysid
 
     ap = argparse.ArgumentParser(prog="hybrid-ppl", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -27,6 +28,22 @@ def _parser() -> argparse.ArgumentParser:
                    help="do not use the persistent JAX compilation cache "
                    "($HYBRID_PPL_CACHE or ~/.cache/hybrid_ppl/jax)")
     s.add_argument("--no-progress", action="store_true")
+    d = sub.add_parser("distill", help="policy distillation (paper Figures 4-5, success rates)",
+                       description="Fit the closed-loop rAR-HMM to each expert's demonstrations "
+                       "for each controller family, evaluate the hybrid policy on fresh "
+                       "swing-ups, write <out>/distill[-quick]/<system>-<expert>.json, the fits "
+                       "and figures. Demonstrations are read from <out>/distill/demos (made by "
+                       "the expert, which needs the [experts] extra, when missing). Resumes.")
+    d.add_argument("--system", nargs="+", default=list(distill.SYSTEMS), choices=distill.SYSTEMS)
+    d.add_argument("--expert", nargs="+", default=list(distill.EXPERTS), choices=distill.EXPERTS)
+    d.add_argument("--quick", action="store_true",
+                   help="20 demonstrations, 40 EM iterations, 20 evaluation rollouts, the "
+                   "1-step auto-regressive family only")
+    d.add_argument("--out", default="results", help="results root (default: results)")
+    d.add_argument("--fresh", action="store_true", help="discard stored entries and start over")
+    d.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent JAX compilation cache")
+    d.add_argument("--no-progress", action="store_true")
     return ap
 
 
@@ -35,11 +52,14 @@ def main(argv=None) -> int:
     import dataclasses
 
     from . import config
-    from .experiments import figures, sysid
 
     config.enable_x64()
     if not args.no_cache:
         config.enable_compilation_cache()
+    if args.command == "distill":
+        return _distill(args)
+    from .experiments import figures, sysid
+
     protocol = sysid.QUICK if args.quick else sysid.FULL
     if args.splits is not None:
         protocol = dataclasses.replace(protocol, num_splits=args.splits)
@@ -47,6 +67,24 @@ def main(argv=None) -> int:
     sysid.run(args.task, args.models, protocol, out, progress=not args.no_progress,
               fresh=args.fresh)
     for path in figures.write_all(out):
+        print(path)
+    return 0
+
+
+def _distill(args) -> int:
+    from .experiments import distill, distill_figures
+
+    protocol = distill.QUICK if args.quick else distill.FULL
+    out = Path(args.out) / ("distill-quick" if args.quick else "distill")
+    results = distill.run(args.system, args.expert, protocol, out,
+                          progress=not args.no_progress, fresh=args.fresh,
+                          demos_dir=Path(args.out) / "distill" / "demos")
+    for name, res in results.items():
+        for fam, e in res["entries"].items():
+            lo, hi = e["wilson95"]
+            print(f"{name:16s} {fam:10s} success {e['successes']}/{e['num_eval']} "
+                  f"(95% CI {lo:.2f}-{hi:.2f}), {e['hybrid_num_params']} parameters")
+    for path in distill_figures.write_all(out):
         print(path)
     return 0
 

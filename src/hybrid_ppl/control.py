@@ -11,8 +11,10 @@ At every control step t, with the new observation ``x_t``:
    rollout.
 2. regime ``z_t = argmax b_t`` (``choice="mode"``, the paper's rule) or ``z_t ~ b_t``
    (``choice="sample"``);
-3. action ``u_t = K_{z_t} [phi(x_t), x_{t-1}, ..., x_{t-M}, 1]`` (the regime's mean action),
-   clipped to ``±umax``. Steps t < M see the missing history as copies of ``x_0``.
+3. action ``u_t = K_{z_t} [phi(x_t), x_{t-1}, ..., x_{t-M}, 1]`` (the regime's mean action), or
+   the belief-weighted mean over regimes ``sum_k b_t[k] K_k [...]`` (``choice="average"``, what
+   the authors' code deploys), clipped to ``±umax``. Steps t < M see the missing history as
+   copies of ``x_0``.
 
 Functional core (jittable, vmappable): :meth:`HybridController.init` -> carry,
 :meth:`HybridController.step` ``(carry, x, key) -> (u, carry)``; :attr:`~HybridController.policy`
@@ -33,7 +35,7 @@ import numpy as np
 from .fit.result import FitResult
 from .model import RARHMM
 
-CHOICES = ("mode", "sample")
+CHOICES = ("mode", "sample", "average")
 
 
 class ControllerState(NamedTuple):
@@ -70,9 +72,11 @@ class HybridPolicy:
         ll = jnp.where(carry.t < L, spec.initial.log_lik(params, x), ll_dyn)
         b = pred + ll
         b = b - jax.nn.logsumexp(b)
-        z = jnp.argmax(b) if self.choice == "mode" else jax.random.categorical(key, b)
+        z = jnp.argmax(b) if self.choice != "sample" else jax.random.categorical(key, b)
         G = spec.controls.features(x, hist[:M])
-        u = jnp.clip(spec.controls.mean(params, G)[z], -umax, umax)
+        means = spec.controls.mean(params, G)  # (K, U)
+        u = jnp.exp(b) @ means if self.choice == "average" else means[z]
+        u = jnp.clip(u, -umax, umax)
         if self.actions:  # p(z_t | x_{0:t}, u_{0:t}): the applied action's likelihood too
             b = b + jnp.where(carry.t >= M, spec.controls.log_lik(params, G, u), 0.0)
             b = b - jax.nn.logsumexp(b)
@@ -86,7 +90,8 @@ class HybridController:
 
     Args:
         fit: the :class:`~hybrid_ppl.FitResult` of a closed-loop rAR-HMM.
-        choice: "mode" (most likely regime) or "sample" (a regime drawn from the belief).
+        choice: "mode" (most likely regime), "sample" (a regime drawn from the belief) or
+            "average" (the belief-weighted mean action; ``regime`` is then the argmax).
         umax: action bound (scalar or ``(U,)``); ``None``: no clipping.
         actions: also condition the belief on the applied actions (see the module docstring).
     """

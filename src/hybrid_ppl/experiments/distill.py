@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,21 +36,24 @@ from ..experts import DEMOS, EXPERTS, SYSTEMS
 from ..model import RARHMM
 from .records import compile_seconds, load, machine, versions, write_json
 
-#: The paper's three controller families (its main result uses "ar1").
+#: The paper's three controller families (its text's main result uses "ar1"), and both
+#: extensions combined. Degree 3 is what the authors' code used for the SAC imitation.
 FAMILIES = {
     "linear": LinearFeedback(degree=1, lags=0),
-    "polynomial": LinearFeedback(degree=2, lags=0),
+    "polynomial": LinearFeedback(degree=3, lags=0),
     "ar1": LinearFeedback(degree=1, lags=1),
+    "ar1-polynomial": LinearFeedback(degree=3, lags=1),
 }
-LABELS = {"linear": "linear feedback", "polynomial": "polynomial (degree 2)",
-          "ar1": "1-step auto-regressive"}
+LABELS = {"linear": "linear feedback", "polynomial": "polynomial (degree 3)",
+          "ar1": "1-step auto-regressive", "ar1-polynomial": "1-step AR, polynomial (degree 3)"}
 
 
 @dataclass(frozen=True)
 class Protocol:
     """Budgets of a distillation study. ``num_demos`` of the stored demonstrations are used;
-    evaluation rollouts are ``eval_steps`` long from the hanging-down reset, seeded
-    ``eval_seed`` (the demonstrations use :data:`~hybrid_ppl.experts.DEMOS`' seed 0)."""
+    every family is fitted once per seed of ``fit_seeds`` (k-means initialisations), and every
+    fit is evaluated on ``num_eval`` rollouts of ``eval_steps`` from the hanging-down reset,
+    seeded ``eval_seed`` (the demonstrations use :data:`~hybrid_ppl.experts.DEMOS`' seed 0)."""
 
     num_states: int = 5
     hidden: int = 24
@@ -57,7 +61,7 @@ class Protocol:
     num_demos: int = 50
     em_iters: int = 100
     restarts: int = 1
-    fit_seed: int = 0
+    fit_seeds: tuple[int, ...] = (0, 1, 2)
     num_eval: int = 50
     eval_steps: int = 750
     eval_seed: int = 1
@@ -66,7 +70,8 @@ class Protocol:
 
 
 FULL = Protocol()
-QUICK = Protocol(num_demos=20, em_iters=40, num_eval=20, families=("ar1",))
+QUICK = Protocol(num_demos=20, em_iters=40, fit_seeds=(0,), num_eval=20,
+                 families=("polynomial",))
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -169,34 +174,51 @@ def latency(ctrl: HybridController, x, repeats: int = 5, steps: int = 500) -> di
     return {"python_call_us": best * 1e6, "in_scan_us": in_scan * 1e6}
 
 
-def run_entry(system: str, expert: str, family: str, protocol: Protocol, demos) -> dict:
-    """Fit one controller family on the demonstrations and evaluate it: the stored entry."""
+def run_entry(system: str, expert: str, family: str, protocol: Protocol, demos,
+              fits_dir=None) -> dict:
+    """Fit one controller family on the demonstrations with every seed of
+    ``protocol.fit_seeds`` and evaluate each fit: the stored entry. Its headline is the fit with
+    the best training objective (what restarts would pick); the spread over seeds is kept too.
+    That fit is saved as ``<fits_dir>/<system>-<expert>-<family>.npz`` when ``fits_dir`` is
+    given."""
     obs, act = observed(demos, system, protocol.observation, protocol.num_demos)
     s = spec(system, family, protocol)
-    t0 = time.perf_counter()
-    with compile_seconds() as c:
-        fit = s.fit(obs, act, num_iters=protocol.em_iters, restarts=protocol.restarts,
-                    seed=protocol.fit_seed, progress=False)
-    fit_s = time.perf_counter() - t0
     umax = float(envs.get_system(system).Params().umax)
-    ctrl = HybridController(fit, choice=protocol.choice, umax=umax)
-    t1 = time.perf_counter()
-    _, ok = evaluate(ctrl, system, protocol)
-    eval_s = time.perf_counter() - t1
-    k, n = int(ok.sum()), int(ok.size)
+    runs, fits = [], []
+    with compile_seconds() as c:
+        for seed in protocol.fit_seeds:
+            t0 = time.perf_counter()
+            fit = s.fit(obs, act, num_iters=protocol.em_iters, restarts=protocol.restarts,
+                        seed=seed, progress=False)
+            fit_s = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            _, ok = evaluate(HybridController(fit, choice=protocol.choice, umax=umax), system,
+                             protocol)
+            fits.append(fit)
+            runs.append({"seed": seed, "successes": int(ok.sum()), "success_flags": ok.tolist(),
+                         "objective": float(fit.objective), "converged": bool(fit.converged),
+                         "em_iterations": int(len(fit.history)), "fit_seconds": fit_s,
+                         "eval_seconds": time.perf_counter() - t1})
+    best = int(np.argmax([r["objective"] for r in runs]))
+    fit, head = fits[best], runs[best]
+    if fits_dir is not None:
+        Path(fits_dir).mkdir(parents=True, exist_ok=True)
+        fit.save(Path(fits_dir) / f"{system}-{expert}-{family}.npz")
+    k, n = head["successes"], protocol.num_eval
+    rates = np.array([r["successes"] for r in runs]) / n
     demo_ok = demos.meta.get("success")
+    ctrl = HybridController(fit, choice=protocol.choice, umax=umax)
     return {
         "family": family, "label": LABELS[family], "num_states": protocol.num_states,
-        "successes": k, "num_eval": n, "success_rate": k / n, "wilson95": list(wilson(k, n)),
-        "success_flags": ok.tolist(),
+        "seed": head["seed"], "successes": k, "num_eval": n, "success_rate": k / n,
+        "wilson95": list(wilson(k, n)), "success_flags": head["success_flags"],
+        "seed_success_rates": rates.tolist(), "success_median_over_seeds": float(
+            np.median(rates)), "success_worst_over_seeds": float(rates.min()),
         "hybrid_num_params": int(fit.num_params),
         "controller_num_params": int(sum(np.size(v) for v in fit.controllers().values())),
         "expert_num_params": expert_params(system, expert, demos),
         "expert_demo_success": None if demo_ok is None else float(np.mean(demo_ok)),
-        "fit_seconds": fit_s, "fit_compile_seconds": c[0], "eval_seconds": eval_s,
-        "em_iterations": int(len(fit.history)), "converged": bool(fit.converged),
-        "objective": float(fit.objective),
-        "latency": latency(ctrl, obs[0, 0]),
+        "compile_seconds": c[0], "runs": runs, "latency": latency(ctrl, obs[0, 0]),
     }
 
 
@@ -219,7 +241,7 @@ def run(systems, experts, protocol: Protocol = FULL, out="results/distill",
     out.mkdir(parents=True, exist_ok=True)
     demos_dir = out / "demos" if demos_dir is None else Path(demos_dir)
     proto = dataclasses.asdict(protocol)
-    proto["families"] = list(protocol.families)
+    proto = json.loads(json.dumps(proto))  # tuples as lists, as stored
     units = [(s, e, f) for s in systems for e in experts for f in protocol.families]
     bar = None
     if progress:
@@ -244,7 +266,7 @@ def run(systems, experts, protocol: Protocol = FULL, out="results/distill",
             if bar is not None:
                 bar.set_description(f"{s} {e} {f}")
             demos = demonstrations(s, e, demos_dir)
-            results[name]["entries"][f] = run_entry(s, e, f, protocol, demos)
+            results[name]["entries"][f] = run_entry(s, e, f, protocol, demos, out / "fits")
             write_json(path, results[name])
         if bar is not None:
             bar.update(1)
