@@ -167,8 +167,9 @@ def test_distill_runner_end_to_end(tmp_path, demos):
         assert e["success_worst_over_seeds"] == min(r["successes"] for r in e["runs"]) / 3
     assert (out / "fits" / "pendulum-sac-ar1.npz").exists()
     paths = distill_figures.write_all(out, family="ar1")
-    assert [p.name for p in paths] == ["portraits-pendulum.png", "trajectories.png"]
-    assert all(p.stat().st_size > 10_000 for p in paths)
+    assert [p.name for p in paths] == ["portraits-pendulum.png", "trajectories.png", "table.md"]
+    assert all(p.stat().st_size > 10_000 for p in paths[:2])
+    assert "| pendulum | sac (7) | 1-step auto-regressive |" in paths[2].read_text()
     # 3 regimes x (1 x (3 + 3 + 1) gains + 1 variance): 1-step AR feedback on trig (D = 3)
     assert stored["entries"]["ar1"]["controller_num_params"] == 3 * 8
     # resume: a deleted entry is recomputed identically

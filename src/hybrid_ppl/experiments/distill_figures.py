@@ -7,6 +7,7 @@
   parked there settles; AR controllers see the state as its own history).
 - ``trajectories.png`` (paper Figure 5): rollouts of the hybrid policies from the hanging-down
   reset, pole angle and action over time with the active regime shaded.
+- ``table.md``: success rates, parameter counts and latency of every stored entry.
 """
 
 from __future__ import annotations
@@ -178,4 +179,27 @@ def write_all(directory, family: str = "ar1") -> list[Path]:
                 for s, by_expert in fits.items() for e, fit in by_expert.items()}
     if policies:
         out.append(trajectories(policies, directory / "trajectories.png"))
-    return out
+    (directory / "table.md").write_text(table(directory))
+    return out + [directory / "table.md"]
+
+
+def table(directory) -> str:
+    """Markdown table of every stored ``<directory>/<system>-<expert>.json``."""
+    from .distill import LABELS
+    from .records import load
+
+    rows = ["| system | expert (params) | controllers | success, best-objective fit (95% CI) | "
+            "success per fit seed | hybrid params (controllers) | step latency in scan / "
+            "from Python (us) |", "|---|---|---|---|---|---|---|"]
+    for path in sorted(Path(directory).glob("*-*.json")):
+        r = load(path)
+        for fam, e in r["entries"].items():
+            lo, hi = e["wilson95"]
+            seeds = ", ".join(f"{x:.0%}" for x in e["seed_success_rates"])
+            lat = e["latency"]
+            rows.append(
+                f"| {r['system']} | {r['expert']} ({e['expert_num_params']}) | {LABELS[fam]} | "
+                f"**{e['successes']}/{e['num_eval']}** ({lo:.2f}-{hi:.2f}) | {seeds} | "
+                f"{e['hybrid_num_params']} ({e['controller_num_params']}) | "
+                f"{lat['in_scan_us']:.1f} / {lat['python_call_us']:.0f} |")
+    return "\n".join(rows) + "\n"
