@@ -370,9 +370,16 @@ def test_nuts_on_the_same_model_from_the_em_estimate(fits):
     post = tree["posterior"]
     assert post["dyn_weights"].dims == ("chain", "draw", "state", "obs_dim", "dyn_feature")
     assert post["trans_net__out_kernel"].shape[:2] == (1, 10)
-    ll = tree["log_likelihood"]["chain"]
+    ll = tree["log_likelihood"]["trajectory"]
     assert ll.dims == ("chain", "draw", "sequence") and ll.shape == (1, 10, 4)
     assert np.all(np.isfinite(ll.values))
+    stats = tree["sample_stats"]
+    assert {"diverging", "energy", "tree_depth", "n_steps", "acceptance_rate",
+            "step_size"} <= set(stats.data_vars)
+    np.testing.assert_array_equal(stats["tree_depth"].values,
+                                  np.floor(np.log2(stats["n_steps"].values)) + 1)
+    import arviz as az
+    assert np.all(np.isfinite(az.bfmi(tree)["energy"].values))  # the energy ArviZ reads
     em_ll = fit.log_likelihood(obs, act).sum()
     # draws stay near the mode they started from: within a few nats per parameter
     assert np.all(np.abs(ll.values.sum(-1) - em_ll) < 0.5 * abs(em_ll) + 50)

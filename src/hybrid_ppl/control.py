@@ -52,7 +52,7 @@ class ControllerState(NamedTuple):
 
 @dataclass(frozen=True)
 class HybridPolicy:
-    """The pure step function, hashable by (spec, choice) so one compiled rollout serves every
+    """The pure step function, hashable by its fields so one compiled rollout serves every
     fit of a spec. ``policy(key, x, t, carry, params, stats, umax) -> (u, carry)``."""
 
     spec: RARHMM

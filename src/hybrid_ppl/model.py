@@ -162,7 +162,7 @@ class RARHMM:
         params = self.sample_params(d.noise_level)
         log_pi0, log_trans, log_lik = self.potentials(params, d)
         with numpyro.plate("sequences", N):
-            numpyro.factor("chain", _log_marginal(log_pi0, log_trans, log_lik, lengths))
+            numpyro.factor("trajectory", _log_marginal(log_pi0, log_trans, log_lik, lengths))
 
     def log_prior(self, params: dict, noise_level=None):
         """log p(theta): the parameter sites of :meth:`model` alone."""

@@ -20,7 +20,10 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init: FitResult | None = None,
              lengths=None, progress: bool = True, **nuts_kwargs):
     """Run NUTS on ``spec.model`` and return the ArviZ ``DataTree``: ``posterior`` (named dims as
     :meth:`FitResult.to_arviz`), ``sample_stats`` and the per-sequence log likelihood
-    ``log_likelihood/chain (chain, draw, sequence)`` (for LOO / WAIC).
+    ``log_likelihood/trajectory (chain, draw, sequence)`` (for ``az.loo`` / ``az.waic`` over
+    sequences). ``sample_stats`` holds what ArviZ's diagnostics read: ``diverging``, ``energy``
+    (``az.bfmi``, energy plots), ``tree_depth``, ``n_steps``, ``acceptance_rate``,
+    ``step_size``.
 
     ``init``: a FitResult (or params dict) whose values start every chain; the spec stays the
     caller's (the structures must agree) and a FitResult's input standardisation is kept.
@@ -33,12 +36,19 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init: FitResult | None = None,
     kernel = NUTS(spec.model, init_strategy=strategy, **nuts_kwargs)
     mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
                 chain_method="vectorized", progress_bar=progress)
-    mcmc.run(jax.random.key(seed), d.obs, d.act, d.lengths, d.input_stats)
+    mcmc.run(jax.random.key(seed), d.obs, d.act, d.lengths, d.input_stats,
+             extra_fields=("diverging", "energy", "num_steps", "accept_prob",
+                           "adapt_state.step_size"))
     draws = mcmc.get_samples(group_by_chain=True)
-    stats = {k: np.asarray(v) for k, v in mcmc.get_extra_fields(group_by_chain=True).items()}
+    extra = {k: np.asarray(v) for k, v in mcmc.get_extra_fields(group_by_chain=True).items()}
+    n_steps = extra["num_steps"]
+    stats = {"diverging": extra["diverging"], "energy": extra["energy"], "n_steps": n_steps,
+             "tree_depth": np.floor(np.log2(np.maximum(n_steps, 1))).astype(int) + 1,
+             "acceptance_rate": extra["accept_prob"],
+             "step_size": extra["adapt_state.step_size"]}
     log_lik = jax.jit(jax.vmap(jax.vmap(lambda p: spec.log_joint(p, d))))(draws)
     return to_datatree(spec, draws, {"sample_stats": stats,
-                                     "log_likelihood": {"chain": np.asarray(log_lik)}})
+                                     "log_likelihood": {"trajectory": np.asarray(log_lik)}})
 
 
 __all__ = ["fit_nuts"]

@@ -200,13 +200,14 @@ class FitResult:
 
 def to_datatree(spec: RARHMM, draws: dict, groups: dict | None = None):
     """ArviZ ``DataTree`` from ``draws {site: (chain, draw, ...)}`` with named dims; ``groups``
-    adds e.g. ``sample_stats`` or ``log_likelihood`` (``{"chain": (chain, draw, sequence)}``).
+    adds e.g. ``sample_stats`` or ``log_likelihood`` (``{"trajectory": (chain, draw,
+    sequence)}``, named after the model's per-sequence factor site).
     Site names are made DataTree-safe; ``attrs["sites"]`` maps them back."""
     import arviz as az
 
     post = {_var_name(k): np.asarray(v) for k, v in draws.items()}
     dims = {_var_name(k): _dims(k, np.shape(v)[2:]) for k, v in draws.items()}
-    dims["chain"] = ["sequence"]
+    dims["trajectory"] = ["sequence"]
     tree = az.from_dict({"posterior": post, **(groups or {})}, dims=dims,
                         coords={"state": np.arange(spec.num_states)})
     tree.attrs["sites"] = json.dumps({_var_name(k): k for k in draws})
