@@ -56,7 +56,7 @@ class Protocol:
     seeded ``eval_seed`` (the demonstrations use :data:`~hybrid_ppl.experts.DEMOS`' seed 0)."""
 
     num_states: int = 5
-    hidden: int = 24
+    hidden: int = 16  # the link's width; 24 (the identification study's) succeeded equally
     observation: str = "trig"
     num_demos: int = 50
     em_iters: int = 100

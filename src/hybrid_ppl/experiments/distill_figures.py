@@ -147,7 +147,7 @@ def trajectories(policies: dict, path, num: int = 3, seed: int = 7, steps: int =
                             policy_state=ctrl.init())
         _, z, _ = ctrl.trace(data.obs)
         t = np.arange(steps) * float(system.Params().dt)
-        th = np.asarray(base.wrap(data.state[..., system.ANGLE_INDEX]))
+        th = np.array(base.wrap(data.state[..., system.ANGLE_INDEX]))
         th[:, 1:][np.abs(np.diff(th, axis=1)) > np.pi] = np.nan  # no lines across the wrap
         for n in range(num):
             axes[0, j].plot(t, th[n], lw=0.9)
