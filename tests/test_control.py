@@ -166,7 +166,7 @@ def test_distill_runner_end_to_end(tmp_path, demos):
         assert head["success_flags"] == e["success_flags"]
         assert e["success_worst_over_seeds"] == min(r["successes"] for r in e["runs"]) / 3
     assert (out / "fits" / "pendulum-sac-ar1.npz").exists()
-    paths = distill_figures.write_all(out, family="ar1")
+    paths = distill_figures.write_all(out)
     assert [p.name for p in paths] == ["portraits-pendulum.png", "trajectories.png", "table.md"]
     assert all(p.stat().st_size > 10_000 for p in paths[:2])
     assert "| pendulum | sac (7) | 1-step auto-regressive |" in paths[2].read_text()

@@ -1,4 +1,5 @@
-"""Figures of the distillation study (headless matplotlib), from the stored fits.
+"""Figures of the distillation study (headless matplotlib), from the stored fits of each
+setting's most successful controller family.
 
 - ``portraits-<system>.png`` (paper Figure 4): the unforced dynamics the closed-loop model learned
   (left), and the closed loop of the true system under each expert's hybrid policy, coloured by
@@ -166,16 +167,32 @@ def trajectories(policies: dict, path, num: int = 3, seed: int = 7, steps: int =
     return path
 
 
-def write_all(directory, family: str = "ar1") -> list[Path]:
-    """Figures from ``<directory>/fits/<system>-<expert>-<family>.npz``; returns the paths."""
+def best_fits(directory) -> dict:
+    """``{system: {expert: FitResult}}``: per stored ``<system>-<expert>.json`` the saved fit of
+    its most successful controller family (the first of :data:`~.distill.FAMILIES` on ties)."""
+    from .distill import FAMILIES
+    from .records import load
+
     directory = Path(directory)
-    fits = {}
-    for f in sorted((directory / "fits").glob(f"*-{family}.npz")):
-        system_name, expert = f.stem.split("-")[:2]
-        fits.setdefault(system_name, {})[expert] = FitResult.load(f)
-    out = []
-    for system_name, by_expert in fits.items():
-        out.append(portraits(by_expert, system_name, directory / f"portraits-{system_name}.png"))
+    out = {}
+    for path in sorted(directory.glob("*-*.json")):
+        r = load(path)
+        order = [f for f in FAMILIES if f in r["entries"]]
+        if not order:
+            continue
+        fam = max(order, key=lambda f: (r["entries"][f]["success_rate"], -order.index(f)))
+        fit = FitResult.load(directory / "fits" / f"{r['system']}-{r['expert']}-{fam}.npz")
+        out.setdefault(r["system"], {})[r["expert"]] = fit
+    return out
+
+
+def write_all(directory) -> list[Path]:
+    """Portraits and trajectories of each setting's most successful family (:func:`best_fits`)
+    and the table; returns the paths."""
+    directory = Path(directory)
+    fits = best_fits(directory)
+    out = [portraits(by_expert, s, directory / f"portraits-{s}.png")
+           for s, by_expert in fits.items()]
     policies = {(s, e): HybridController(fit, umax=float(envs.get_system(s).Params().umax))
                 for s, by_expert in fits.items() for e, fit in by_expert.items()}
     if policies:
