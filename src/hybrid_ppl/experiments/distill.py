@@ -34,7 +34,7 @@ from ..control import HybridController
 from ..envs import base
 from ..experts import DEMOS, EXPERTS, SYSTEMS
 from ..model import RARHMM
-from .records import compile_seconds, load, machine, versions, write_json
+from .records import check_names, compile_seconds, load, machine, versions, write_json
 
 #: The paper's three controller families (its text's main result uses "ar1"), and both
 #: extensions combined. Degree 3 is what the authors' code used for the SAC imitation.
@@ -228,15 +228,9 @@ def run(systems, experts, protocol: Protocol = FULL, out="results/distill",
     """Run (or resume) the study; returns ``{"<system>-<expert>": result}`` as written to
     ``out``. Demonstrations come from ``demos_dir`` (default ``<out>/demos``)."""
     require_x64()
-    for s in systems:
-        if s not in SYSTEMS:
-            raise ValueError(f"systems: unknown system {s!r}; expected some of {SYSTEMS}")
-    for e in experts:
-        if e not in EXPERTS:
-            raise ValueError(f"experts: unknown expert {e!r}; expected some of {EXPERTS}")
-    for f in protocol.families:
-        if f not in FAMILIES:
-            raise ValueError(f"protocol.families: unknown {f!r}; expected {tuple(FAMILIES)}")
+    systems = check_names("systems", systems, SYSTEMS)
+    experts = check_names("experts", experts, EXPERTS)
+    check_names("protocol.families", protocol.families, FAMILIES)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     demos_dir = out / "demos" if demos_dir is None else Path(demos_dir)

@@ -48,6 +48,15 @@ def versions() -> dict:
     return out
 
 
+def check_names(arg: str, names, known) -> list:
+    """``list(names)``, or a ValueError naming ``arg`` and the first unknown name."""
+    names = list(names)
+    for n in names:
+        if n not in known:
+            raise ValueError(f"{arg}: unknown {n!r}; expected some of {tuple(known)}")
+    return names
+
+
 def load(path) -> dict:
     with open(path) as fh:
         return json.load(fh)

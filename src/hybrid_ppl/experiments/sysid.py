@@ -26,7 +26,7 @@ from .. import envs
 from ..components import Neural
 from ..config import require_x64
 from ..model import ARHMM, RARHMM
-from .records import compile_seconds, load, machine, versions, write_json
+from .records import check_names, compile_seconds, load, machine, versions, write_json
 
 MODELS = ("rarhmm", "arhmm", "fnn", "rnn", "lstm", "gp")
 LABELS = {"rarhmm": "rAR-HMM", "arhmm": "AR-HMM", "fnn": "FNN", "rnn": "RNN", "lstm": "LSTM",
@@ -216,13 +216,7 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
         fresh: bool = False) -> dict:
     """Run (or resume) the study; returns ``{task: result dict}`` as written to ``out``."""
     require_x64()
-    tasks, models = list(tasks), list(models)
-    for t in tasks:
-        if t not in TASKS:
-            raise ValueError(f"tasks: unknown task {t!r}; expected some of {tuple(TASKS)}")
-    for m in models:
-        if m not in MODELS:
-            raise ValueError(f"models: unknown model {m!r}; expected some of {MODELS}")
+    tasks, models = check_names("tasks", tasks, TASKS), check_names("models", models, MODELS)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     units = [(t, m, s) for t in tasks for m in models if m != "gp" or TASKS[t].gp
