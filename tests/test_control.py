@@ -186,3 +186,13 @@ def test_distill_runner_end_to_end(tmp_path, demos):
         distill.run(["ball"], ["sac"], TINY, out, progress=False)
     with pytest.raises(ValueError, match="expert"):
         distill.demonstrations("pendulum", "mpc", demos_dir)
+
+
+def test_cli_distill_arguments():
+    from hybrid_ppl import cli
+
+    args = cli._parser().parse_args(["distill", "--quick", "--system", "pendulum"])
+    assert args.quick and args.system == ["pendulum"] and args.expert == list(distill.EXPERTS)
+    assert args.demos == "results/distill/demos"  # the committed demonstrations, whatever --out
+    with pytest.raises(SystemExit):
+        cli._parser().parse_args(["distill", "--system", "ball"])

@@ -32,14 +32,16 @@ def _parser() -> argparse.ArgumentParser:
                        description="Fit the closed-loop rAR-HMM to each expert's demonstrations "
                        "for each controller family, evaluate the hybrid policy on fresh "
                        "swing-ups, write <out>/distill[-quick]/<system>-<expert>.json, the fits "
-                       "and figures. Demonstrations are read from <out>/distill/demos (made by "
-                       "the expert, which needs the [experts] extra, when missing). Resumes.")
+                       "and figures. Demonstrations are read from --demos (made by the expert, "
+                       "which needs the [experts] extra, when missing). Resumes.")
     d.add_argument("--system", nargs="+", default=list(distill.SYSTEMS), choices=distill.SYSTEMS)
     d.add_argument("--expert", nargs="+", default=list(distill.EXPERTS), choices=distill.EXPERTS)
     d.add_argument("--quick", action="store_true",
                    help="20 demonstrations, 40 EM iterations, 20 evaluation rollouts, the "
                    "1-step auto-regressive family only")
     d.add_argument("--out", default="results", help="results root (default: results)")
+    d.add_argument("--demos", default="results/distill/demos",
+                   help="demonstrations directory (default: the committed results/distill/demos)")
     d.add_argument("--fresh", action="store_true", help="discard stored entries and start over")
     d.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent JAX compilation cache")
@@ -78,7 +80,7 @@ def _distill(args) -> int:
     out = Path(args.out) / ("distill-quick" if args.quick else "distill")
     results = distill.run(args.system, args.expert, protocol, out,
                           progress=not args.no_progress, fresh=args.fresh,
-                          demos_dir=Path(args.out) / "distill" / "demos")
+                          demos_dir=args.demos)
     for name, res in results.items():
         for fam, e in res["entries"].items():
             lo, hi = e["wilson95"]
