@@ -481,6 +481,7 @@ def _run(system: str, protocol: DemoProtocol, settings: Settings | None, progres
             "demos": dataclasses.asdict(protocol),
         },
         "expert": "ilqr",
+        "num_params": num_params(system, protocol.num_steps),
         "controller": "u_expert = u*_t + G_t (x_t - x*_t): FDDP plan + feedback gains, re-planned "
                       "every `replan` steps (warm-started), upright LQR inside its unsaturated "
                       "value level set",
