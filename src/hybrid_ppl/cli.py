@@ -37,8 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--system", nargs="+", default=list(distill.SYSTEMS), choices=distill.SYSTEMS)
     d.add_argument("--expert", nargs="+", default=list(distill.EXPERTS), choices=distill.EXPERTS)
     d.add_argument("--quick", action="store_true",
-                   help="20 demonstrations, 40 EM iterations, 20 evaluation rollouts, the "
-                   "1-step auto-regressive family only")
+                   help="20 demonstrations, 40 EM iterations, one seed, 20 evaluation "
+                   "rollouts, the polynomial family only (about a minute)")
     d.add_argument("--out", default="results", help="results root (default: results)")
     d.add_argument("--demos", default="results/distill/demos",
                    help="demonstrations directory (default: the committed results/distill/demos)")

@@ -23,7 +23,8 @@ ACT_DIM = 1
 OBS_DIMS = {"joint": 4, "trig": 5}
 INITS = ("global", "local")
 NUM_STEPS = 250
-ANGLE_INDEX = 1  # th in the state (upright at 0)
+ANGLE_INDEX = 1  # th in the state (upright at 0); also cos th in the trig observation
+VELOCITY_INDEX = 3  # thdot in the state
 COST_WEIGHTS = (1.0, 2.0, 0.1, 0.1)  # on [x, wrap(th), xdot, thdot] squared
 ACTION_WEIGHT = 1e-2
 

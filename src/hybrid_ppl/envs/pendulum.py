@@ -21,7 +21,8 @@ ACT_DIM = 1
 OBS_DIMS = {"joint": 2, "trig": 3}
 INITS = ("global", "local")
 NUM_STEPS = 250
-ANGLE_INDEX = 0  # th in the state (upright at 0)
+ANGLE_INDEX = 0  # th in the state (upright at 0); also cos th in the trig observation
+VELOCITY_INDEX = 1  # thdot in the state
 
 
 @jax.tree_util.register_dataclass

@@ -27,27 +27,20 @@ from ..fit.result import FitResult
 _CMAP = "tab10"
 
 
-def _velocity_index(system) -> int:
-    """Index of the pole's angular velocity in the state."""
-    return system.ANGLE_INDEX + (1 if system.NAME == "pendulum" else 2)
-
-
 def _grid(system, n: int = 41):
     th = np.linspace(-np.pi, np.pi, n)
     thd = np.linspace(-8.0, 8.0, n) if system.NAME == "pendulum" else np.linspace(-10, 10, n)
     T, W = np.meshgrid(th, thd)
     states = np.zeros(T.shape + (system.STATE_DIM,))
     states[..., system.ANGLE_INDEX] = T
-    states[..., _velocity_index(system)] = W
+    states[..., system.VELOCITY_INDEX] = W
     return T, W, states
 
 
 def _stationary_regime(fit: FitResult, x, u):
     spec = fit.spec
     P = jnp.exp(spec.transitions.log_trans(fit.params, fit.input_stats(jnp.concatenate([x, u]))))
-    w = jnp.ones(spec.num_states) / spec.num_states
-    for _ in range(50):
-        w = w @ P
+    w = jax.lax.fori_loop(0, 50, lambda _, w: w @ P, jnp.ones(spec.num_states) / spec.num_states)
     return jnp.argmax(w)
 
 
@@ -79,9 +72,9 @@ def _learned_flow(fit: FitResult, system, states, dt):
     X = spec.dynamics.features(obs[..., None, :], jnp.zeros(obs.shape[:-1] + (spec.act_dim,)))
     nxt = np.asarray(jnp.take_along_axis(spec.dynamics.mean(fit.params, X),
                                          jnp.asarray(z)[..., None, None], axis=-2)[..., 0, :])
-    i = 0 if system.NAME == "pendulum" else 1  # cos th at obs index i, sin th at i + 1
+    i = system.ANGLE_INDEX  # cos th at trig-observation index i, sin th at i + 1
     th_next = np.arctan2(nxt[..., i + 1], nxt[..., i])
-    th, v = states[..., system.ANGLE_INDEX], _velocity_index(system)
+    th, v = states[..., system.ANGLE_INDEX], system.VELOCITY_INDEX
     return (np.asarray(base.wrap(th_next - th)) / dt, (nxt[..., -1] - states[..., v]) / dt), z
 
 
@@ -106,7 +99,7 @@ def portraits(fits: dict, system_name: str, path) -> Path:
     system = envs.get_system(system_name)
     p = system.Params()
     T, W, states = _grid(system)
-    v = _velocity_index(system)
+    v = system.VELOCITY_INDEX
     experts = list(fits)
     fig, axes = plt.subplots(1, 1 + len(experts), figsize=(3.6 * (1 + len(experts)), 3.4),
                              sharey=True, constrained_layout=True)
