@@ -13,3 +13,43 @@ def _free_compiled_programs():
     the CI machine: LLVM then fails with "Cannot allocate memory" although RAM is free."""
     yield
     jax.clear_caches()
+
+
+@pytest.fixture(scope="session")
+def three_regimes():
+    """Shared by tests/test_relabel.py and tests/test_selection.py, so that the two pay for one
+    NUTS compilation (its results are data and survive the cache clearing above).
+
+    A known scalar AR-HMM with K=3 regimes around -3, 0 and 3 (noise sd 0.2, sticky switching),
+    8 sequences x 100 steps (4 train, 4 test), EM fits for K = 1..4 (4 restarts each), and two
+    NUTS chains for K = 3 started from the EM fit and from its copy relabelled by ``PERM``
+    (``fit_nuts`` relabels them to the first by default). The sampling trees are capped at
+    depth 2 (warm-up 10), which keeps it a valid sampler and trips the max-depth warning; the
+    warnings are returned. Returns ``dict(truth, train, test, fits {K: FitResult}, perm, tree,
+    warnings)``."""
+    import dataclasses
+    import warnings
+
+    import numpy as np
+
+    from hybrid_ppl.fit import FitResult, fit_nuts
+    from hybrid_ppl.fit.relabel import permute_params
+
+    params = {"init_probs": np.ones(3) / 3, "init_weights": np.array([-3.0, 0.0, 3.0])
+              .reshape(3, 1, 1), "init_cov": np.ones((3, 1, 1)),
+              "trans_probs": np.full((3, 3), 0.05) + 0.85 * np.eye(3),
+              "dyn_weights": np.array([[[0.5, -1.5]], [[0.5, 0.0]], [[0.5, 1.5]]]),
+              "dyn_cov": np.full((3, 1, 1), 0.04)}
+    truth = FitResult(spec=hybrid_ppl.ARHMM(3, 1), params=params, history=np.zeros(1))
+    _, obs, _ = truth.sample(0, 100, 8)
+    train, test = obs[:4], obs[4:]
+    fits = {K: hybrid_ppl.ARHMM(K, 1).fit(train, num_iters=50, restarts=4, progress=False)
+            for K in (1, 2, 3, 4)}
+    perm = np.array([1, 2, 0])  # a 3-cycle: not its own inverse, so conventions are tested
+    moved = dataclasses.replace(fits[3], params=permute_params(fits[3].params, perm))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        tree = fit_nuts(fits[3].spec, train, init=[fits[3], moved], num_warmup=40,
+                        num_samples=40, max_tree_depth=(10, 2), progress=False)
+    return dict(truth=truth, train=train, test=test, fits=fits, perm=perm, tree=tree,
+                warnings=[str(w.message) for w in caught])

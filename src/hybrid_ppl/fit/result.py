@@ -208,6 +208,7 @@ def to_datatree(spec: RARHMM, draws: dict, groups: dict | None = None):
     post = {_var_name(k): np.asarray(v) for k, v in draws.items()}
     dims = {_var_name(k): _dims(k, np.shape(v)[2:]) for k, v in draws.items()}
     dims["trajectory"] = ["sequence"]
+    dims["relabel_permutation"] = ["state"]  # sample_stats of a relabelled fit_nuts run
     tree = az.from_dict({"posterior": post, **(groups or {})}, dims=dims,
                         coords={"state": np.arange(spec.num_states)})
     tree.attrs["sites"] = json.dumps({_var_name(k): k for k in draws})
@@ -234,10 +235,24 @@ def _dims(site: str, shape) -> list[str]:
         "trans_probs": ["state", "state_to"],
         "trans_logits": ["state", "state_to"],
         "trans_weights": ["state_to", "trans_feature"],
+        # the neural link's output layer: one unit per destination regime
+        "trans_net/out.kernel": [f"{_var_name('trans_net/out.kernel')}_dim_0", "state_to"],
+        "trans_net/out.bias": ["state_to"],
     }
     if site in table:
         return table[site]
     return [f"{_var_name(site)}_dim_{i}" for i in range(len(shape))]
+
+
+REGIME_DIMS = ("state", "state_to")
+
+
+def regime_axes(site: str, ndim: int) -> tuple[int, ...]:
+    """The axes of a site's value (``ndim`` dims, no chain/draw axes) that index regimes: those
+    :func:`to_datatree` names ``state`` or ``state_to``. A relabelling of the regimes permutes
+    exactly these axes (``tests/test_relabel.py`` checks that this leaves the log density of
+    every kind of spec unchanged)."""
+    return tuple(i for i, name in enumerate(_dims(site, (None,) * ndim)) if name in REGIME_DIMS)
 
 
 @partial(jax.jit, static_argnums=0)
