@@ -1,0 +1,109 @@
+"""Model selection over K on data simulated from a known K=3 model (the session fixture
+``three_regimes``, tests/conftest.py): held-out likelihood and BIC pick it; LOO / WAIC over
+sequences from its NUTS posterior are finite and consistent."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import hybrid_ppl as hp
+from hybrid_ppl.selection import (
+    Comparison,
+    compare_models,
+    num_free_params,
+    plot_comparison,
+    waic,
+)
+
+
+def _fits(three_regimes):
+    return {f"K={K}": fit for K, fit in three_regimes["fits"].items()}
+
+
+def test_held_out_likelihood_and_bic_pick_the_true_number_of_regimes(three_regimes, tmp_path):
+    truth, train, test = (three_regimes[k] for k in ("truth", "train", "test"))
+    fits = _fits(three_regimes)
+    table = compare_models(fits, train, test_obs=test)
+    held = {r.num_states: r.test_loglik_per_step for r in table.rows}
+    bic = {r.num_states: r.bic for r in table.rows}
+    assert held[3] > held[2] + 0.1 and held[3] > held[1] + 0.1, held
+    assert held[4] < held[3] + 0.02, held  # a fourth regime buys (almost) nothing held out
+    assert table.best("bic") == "K=3" and bic[4] > bic[3] + 10, bic
+    truth_per_step = truth.log_likelihood(test).sum() / test.shape[0] / test.shape[1]
+    assert abs(held[3] - truth_per_step) < 0.05, (held[3], truth_per_step)
+    # the table's own numbers
+    r3 = table["K=3"]
+    assert r3.train_steps == 400 and r3.num_params == fits["K=3"].num_params == 18
+    assert r3.train_loglik == pytest.approx(fits["K=3"].log_likelihood(train).sum())
+    assert r3.bic == pytest.approx(r3.num_free * math.log(400) - 2 * r3.train_loglik)
+    assert r3.loo is None and r3.waic is None
+    md = table.to_markdown()
+    assert md.count("\n") == 2 + 4 and "| K=3 |" in md and "**" in md and "loo" not in md
+    fig = plot_comparison(table, tmp_path / "k.png")
+    assert (tmp_path / "k.png").stat().st_size > 1000 and len(fig.axes) == 2
+
+
+def test_num_free_params_counts_the_unconstrained_dimension(three_regimes):
+    for K, fit in three_regimes["fits"].items():  # a simplex of K counts K-1, a 1x1 cov 1
+        # init probs, means, variances; transition rows; dynamics weights, variances
+        assert num_free_params(fit.spec) == (K - 1) + K + K + K * (K - 1) + 2 * K + K
+    spec = hp.RARHMM(2, 2, 1, transitions=hp.components.Linear())
+    # init 1 + 4 + 6, logits 4, link weights 2 x 3, dynamics 2 x 2 x 4 + 2 x 3
+    assert num_free_params(spec) == 1 + 4 + 6 + 4 + 6 + 16 + 6
+
+
+def test_loo_and_waic_over_sequences_from_the_posterior(three_regimes, tmp_path):
+    train, test, tree = three_regimes["train"], three_regimes["test"], three_regimes["tree"]
+    fits = _fits(three_regimes)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # ArviZ: high Pareto k, 4 sequences
+        table = compare_models({"K=2": fits["K=2"], "K=3": (fits["K=3"], tree)}, train,
+                               test_obs=test)
+    r = table["K=3"]
+    for v in (r.loo, r.loo_se, r.p_loo, r.pareto_k_max, r.waic, r.waic_se, r.p_waic):
+        assert v is not None and np.isfinite(v)
+    ll = tree["log_likelihood"]["trajectory"].values.reshape(-1, 4)
+    lppd = np.sum(np.log(np.mean(np.exp(ll - ll.max(0)), 0)) + ll.max(0))
+    assert r.loo < lppd and r.waic < lppd  # both subtract a positive complexity term
+    assert 0 < r.p_waic < 2 * r.num_free and 0 < r.p_loo < 2 * r.num_free
+    assert abs(r.loo - r.waic) < 0.1 * abs(r.loo)
+    assert table["K=2"].loo is None and table.best("loo") == "K=3"
+    md = table.to_markdown()
+    assert "| loo |" in md and "—" in md
+    assert len(table.plot(tmp_path / "k.png").axes) == 3
+
+
+def test_waic_matches_its_definition():
+    rng = np.random.default_rng(0)
+    ll = rng.normal(size=(2, 30, 5)) - 3.0
+    flat = ll.reshape(60, 5)
+    pointwise = np.log(np.exp(flat).mean(0)) - flat.var(0, ddof=1)
+    out = waic(ll)
+    assert out["waic"] == pytest.approx(pointwise.sum())
+    assert out["p_waic"] == pytest.approx(flat.var(0, ddof=1).sum())
+    assert out["waic_se"] == pytest.approx(np.sqrt(5 * pointwise.var()))
+
+
+def test_bad_input_raises_value_error(three_regimes):
+    train = three_regimes["train"]
+    fits = _fits(three_regimes)
+    with pytest.raises(ValueError, match="fits"):
+        compare_models({}, train)
+    with pytest.raises(ValueError, match="fits"):
+        compare_models({"a": "not a fit"}, train)
+    with pytest.raises(ValueError, match="fits"):
+        compare_models({"a": (fits["K=1"], {"posterior": None})}, train)
+    with pytest.raises(ValueError, match="fits"):  # a posterior of other data
+        tree = three_regimes["tree"]
+        compare_models({"a": (fits["K=3"], tree)}, train[:2])
+    with pytest.raises(ValueError, match="obs"):
+        compare_models(fits, np.zeros((2, 10, 3)))
+    with pytest.raises(ValueError, match="criterion"):
+        compare_models(fits, train).best("aic")
+    with pytest.raises(ValueError, match="criterion"):
+        compare_models(fits, train).best("loo")  # no posterior given
+    with pytest.raises(ValueError, match="comparison"):
+        plot_comparison([1, 2])
+    assert isinstance(compare_models({"K=1": fits["K=1"]}, train), Comparison)
