@@ -43,6 +43,11 @@ def test_held_out_likelihood_and_bic_pick_the_true_number_of_regimes(three_regim
     assert md.count("\n") == 2 + 4 and "| K=3 |" in md and "**" in md and "loo" not in md
     fig = plot_comparison(table, tmp_path / "k.png")
     assert (tmp_path / "k.png").stat().st_size > 1000 and len(fig.axes) == 2
+    # Datasets are taken as they are (a model without inputs ignores their empty actions)
+    as_data = [hp.envs.Dataset(obs=x, act=np.zeros(x.shape[:2] + (0,)), state=x)
+               for x in (train, test)]
+    same = compare_models(fits, as_data[0], test_obs=as_data[1])
+    assert same.to_dicts() == table.to_dicts()
 
 
 def test_num_free_params_counts_the_unconstrained_dimension(three_regimes):

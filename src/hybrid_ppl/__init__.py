@@ -16,9 +16,13 @@ from hybrid_ppl.components import (  # noqa: E402
     Recurrent,
     Stationary,
 )
-from hybrid_ppl.fit import FitResult, fit_em, fit_em_many, fit_map  # noqa: E402
+from hybrid_ppl.fit import FitResult, fit_em, fit_em_many, fit_map, fit_nuts  # noqa: E402
+from hybrid_ppl.fit.mcmc import SamplerWarning  # noqa: E402
+from hybrid_ppl.fit.relabel import permute_params, relabel_draws, relabel_posterior  # noqa: E402
 from hybrid_ppl.control import HybridController  # noqa: E402
 from hybrid_ppl.model import ARHMM, RARHMM  # noqa: E402
+from hybrid_ppl import selection  # noqa: E402
+from hybrid_ppl.selection import Comparison, compare_models, plot_comparison  # noqa: E402
 
 transitions = components.transitions
 dynamics = components.dynamics
@@ -26,9 +30,11 @@ controls = components.controls
 
 __version__ = "0.1.0"
 __all__ = [
-    "ARHMM", "AutoRegressive", "FitResult", "GaussianRegression", "HybridController",
-    "InitialState",
-    "LinearFeedback", "RARHMM", "Recurrent", "Stationary", "components", "controls", "dynamics",
+    "ARHMM", "AutoRegressive", "Comparison", "FitResult", "GaussianRegression",
+    "HybridController", "InitialState",
+    "LinearFeedback", "RARHMM", "Recurrent", "SamplerWarning", "Stationary", "compare_models",
+    "components", "controls", "dynamics",
     "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map",
-    "inference", "require_x64", "transitions",
+    "fit_nuts", "inference", "permute_params", "plot_comparison", "relabel_draws",
+    "relabel_posterior", "require_x64", "selection", "transitions",
 ]
