@@ -20,7 +20,8 @@ Configuration (default: the library's defaults on the PYTHONPATH):
     --heldback N: also the held-back rule: the restarts are fitted on the first 8 training
         sequences, the one with the best log-likelihood of the 2 held back is continued for N EM
         iterations on all 10.
-    --init-min-frac / --init-floor / --init-feats: prototype initialisations (kmeans_minsize).
+    --init-min-frac / --init-floor / --init-feats: prototype initialisations (kmeans_minsize);
+    --link-steps / --link-scale: the neural link's Adam steps per M-step and weight prior std.
 """
 
 from __future__ import annotations
@@ -184,6 +185,10 @@ def main():
     ap.add_argument("--init-feats", default="xud", choices=["xud", "xd", "x"])
     ap.add_argument("--cross", action="store_true",
                     help="also score every fit (first seed) on every draw's test set")
+    ap.add_argument("--link-steps", type=int, default=None,
+                    help="Adam steps per transition M-step (Neural num_steps)")
+    ap.add_argument("--link-scale", type=float, default=None,
+                    help="prior std of the link's weights (Neural weight_scale)")
     ap.add_argument("--label", default=None)
     ap.add_argument("--json", default=None)
     ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
@@ -227,7 +232,9 @@ def main():
             upd["noise_scale"] = args.rel_noise * args.rel_dof * s2
             upd["noise_dof"] = args.rel_dof + 1.0
         prior = replace(prior, **upd)
-        spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden),
+        link = {k: v for k, v in (("num_steps", args.link_steps),
+                                  ("weight_scale", args.link_scale)) if v is not None}
+        spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **link),
                          dynamics=hp.AutoRegressive(lags=1, prior=prior))
         t_data = time.perf_counter() - t0
         per_restart = []  # [r][i] -> dict

@@ -2,6 +2,8 @@
 
 One data shape (N=3, T=25, D=2, U=1) and one spec keep the JAX compilations to a handful."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -127,6 +129,8 @@ def test_posterior_conditions_on_every_pair_and_interpolates(data, fitted):
 def test_forecast_iterates_the_one_step_mean(data, fitted):
     _, (obs, act) = data
     H = 3
+    # unbounded (these test starts leave the training range; the clip is tested below)
+    fitted = dataclasses.replace(fitted, spec=dataclasses.replace(fitted.spec, clip_margin=None))
     pred = fitted.forecast(obs, act, H)
     assert pred.shape == (N, T, H, D)
     t, h = np.meshgrid(np.arange(T), np.arange(1, H + 1), indexing="ij")
@@ -143,6 +147,19 @@ def test_forecast_iterates_the_one_step_mean(data, fitted):
     per_seq = hp_forecast.nmse(obs, pred, np.full(N, T), [1, H], first_start=0)
     assert got == pytest.approx(dict(zip([1, H], np.nanmean(per_seq, 0), strict=True)), rel=1e-12)
     assert got[1] < got[H] < 0.01
+
+
+def test_forecast_states_stay_in_the_training_range(data, fitted):
+    _, (obs, act) = data
+    tight = dataclasses.replace(fitted, spec=dataclasses.replace(fitted.spec, clip_margin=0.0))
+    pred = tight.forecast(3 * obs, act, 2)  # starts far outside the data
+    x = data[0][0].reshape(-1, D)  # the training observations
+    np.testing.assert_allclose(fitted.posterior.low, x.min(0))
+    np.testing.assert_allclose(fitted.posterior.high, x.max(0))
+    ok = ~np.isnan(pred)
+    lo, hi = (np.broadcast_to(f(x, 0), pred.shape)[ok] for f in (np.min, np.max))
+    assert np.all((pred[ok] >= lo - 1e-12) & (pred[ok] <= hi + 1e-12))
+    assert not np.allclose(pred, fitted.forecast(3 * obs, act, 2), equal_nan=True)
 
 
 def test_fit_many_fits_each_split_alone(data, fitted):

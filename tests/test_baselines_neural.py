@@ -1,6 +1,8 @@
 """Neural baselines (hybrid_ppl.baselines.neural): learning, forecasting convention, causality,
 parameter counts, batching over datasets and input validation. Few tiny shapes, few compiles."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -31,7 +33,9 @@ def mlp_step(fit, x, u):
     for i in range(fit.spec.layers):
         h = np.maximum(h @ p[f"hidden_{i}"]["kernel"] + p[f"hidden_{i}"]["bias"], 0.0)
     y = (h @ p["out"]["kernel"] + p["out"]["bias"]) * fit.norm.out.scale + fit.norm.out.loc
-    return x + y if fit.spec.target == "delta" else y
+    x = x + y if fit.spec.target == "delta" else y
+    pad = fit.spec.clip_margin * (fit.norm.hi - fit.norm.lo)
+    return np.clip(x, fit.norm.lo - pad, fit.norm.hi + pad)
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +65,20 @@ def test_fnn_forecast_iterates_its_one_step_map(fnn_fit):
     np.testing.assert_allclose(pred[:, :-1, 0], x1, rtol=1e-4, atol=1e-5)
     x2 = mlp_step(fnn_fit, x1[:, :-1], act[:, 1:-1])
     np.testing.assert_allclose(pred[:, :-2, 1], x2, rtol=1e-4, atol=1e-5)
+
+
+def test_forecasts_stay_near_the_training_range(fnn_fit, recurrent_fits):
+    """Forecast states are clipped to the training range widened by clip_margin of it (what
+    keeps an iterated net from diverging); clip_margin=None turns it off."""
+    obs, act = linear_data(12, n=2, t=8)
+    obs = obs * 50.0  # far outside the training data
+    for fit in (fnn_fit, *recurrent_fits):
+        lo, hi = fit.norm.lo, fit.norm.hi
+        pred = fit.forecast(obs, act, 3)[:, :5]
+        pad = fit.spec.clip_margin * (hi - lo) * (1 + 1e-6)
+        assert np.all(pred >= lo - pad) and np.all(pred <= hi + pad)
+        free = dataclasses.replace(fit, spec=dataclasses.replace(fit.spec, clip_margin=None))
+        assert np.any(np.abs(free.forecast(obs, act, 3)[:, :5]) > np.abs(hi - lo).max() * 2)
 
 
 def test_nan_exactly_past_the_end(fnn_fit, recurrent_fits):
@@ -166,7 +184,7 @@ def test_no_inputs():
     (dict(width=4, learning_rate=float("nan")), "learning_rate"),
     (dict(width=4, num_steps=0), "num_steps"), (dict(width=4, heldback=0), "heldback"),
     (dict(width=4, split_batch=-1), "split_batch"), (dict(width=4, batch_size=0), "batch_size"),
-    (dict(width=4, dtype="float16"), "dtype"),
+    (dict(width=4, dtype="float16"), "dtype"), (dict(width=4, clip_margin=-0.1), "clip_margin"),
 ])
 def test_spec_validation(kw, name):
     with pytest.raises(ValueError, match=name):

@@ -112,8 +112,9 @@ def _np_filter(p, L, x, u):
     return out
 
 
-def _np_rollout(p, L, x, u, log_filt, t, H, mode):
-    """Forecast x_{t+1..t+H} from start t; returns (H, D) and the regime path (mode only)."""
+def _np_rollout(p, L, x, u, log_filt, t, H, mode, bound=lambda v: v):
+    """Forecast x_{t+1..t+H} from start t; returns (H, D) and the regime path (mode only).
+    ``bound`` is applied to every forecast state."""
     hist = [x[t - l] for l in range(L)]  # x_t, ..., x_{t-L+1}
     z = int(np.argmax(log_filt[t]))
     b = np.exp(log_filt[t])
@@ -129,6 +130,7 @@ def _np_rollout(p, L, x, u, log_filt, t, H, mode):
         else:
             b = b @ P
             xn = b @ means
+        xn = bound(xn)
         preds.append(xn)
         hist = [xn] + hist[:-1]
     return np.array(preds), path
@@ -176,6 +178,35 @@ def test_forecast_several_regimes_matches_numpy_rollout(switching_data, L, mode)
                 switched += len(set(path)) > 1
     if mode == "mode":  # the test has power: regimes change within the horizon
         assert switched >= 0.5 * starts, (switched, starts)
+
+
+def test_forecast_clips_to_the_training_range(switching_data):
+    """With an explosive regime the unbounded mode rollout leaves the data's range, and the
+    default one is the numpy rollout clipped at every step to the range widened by 10 %."""
+    p, seqs = switching_data[1]
+    p = dict(p)
+    p["dyn_weights"] = p["dyn_weights"] * 3.0  # every regime unstable
+    spec = hp.RARHMM(K, D, U, transitions=Linear())
+    obs, act = [s[0] for s in seqs], [s[1] for s in seqs]
+    data = hp.data.standardization(spec.batch(obs, act))  # only its range, as the reference
+    stats = hp.data.Standardization(0 * data.loc, 0 * data.scale + 1, data.low, data.high)
+    fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
+                       history=np.zeros(1), input_stats=stats)
+    lo, hi = np.asarray(stats.low[:D]), np.asarray(stats.high[:D])
+    lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+    H = 8
+    free = fit.forecast(obs, act, horizon=H, clip=None)
+    assert np.nanmax(np.abs(free)) > 10 * np.abs(np.concatenate(obs)).max()
+    pred = fit.forecast(obs, act, horizon=H)
+    x, u = seqs[0]
+    log_filt = _np_filter(p, 1, x, u)
+    for t in range(len(x) - H):
+        ref, _ = _np_rollout(p, 1, x, u, log_filt, t, H, "mode", lambda v: np.clip(v, lo, hi))
+        np.testing.assert_allclose(pred[0, t], ref, rtol=1e-9, atol=1e-10)
+    assert np.all((pred[~np.isnan(pred[..., 0])] >= lo - 1e-12)
+                  & (pred[~np.isnan(pred[..., 0])] <= hi + 1e-12))
+    with pytest.raises(ValueError, match="clip"):
+        fit.forecast(obs, act, horizon=H, clip=-1.0)
 
 
 def test_forecast_modes_differ_when_the_belief_is_mixed(switching_data):

@@ -67,6 +67,22 @@ def test_resume_after_interruption_gives_the_same_file(study):
     assert list(again["entries"]) == list(full["entries"])
 
 
+def test_redo_recomputes_only_the_selected_entries(study):
+    out, _ = study
+    path = out / f"{TASK}.json"
+    full = json.loads(path.read_text())
+    marked = json.loads(path.read_text())
+    for e in marked["entries"].values():
+        e["fit_seconds"] = -1.0  # a mark that only a recomputation removes
+    path.write_text(json.dumps(marked))
+    again = sysid.run([TASK], ["arhmm"], TINY, out, progress=False, redo=True)[TASK]
+    assert again["entries"]["arhmm/2"]["fit_seconds"] > 0
+    assert again["entries"]["arhmm/2"]["test"] == full["entries"]["arhmm/2"]["test"]
+    assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # not selected: kept
+    assert again["entries"]["arhmm/2"]["clip"] == TINY.clip
+    path.write_text(json.dumps(full))
+
+
 def test_figures_and_table(study):
     out, _ = study
     written = figures.write_all(out)

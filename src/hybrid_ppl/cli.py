@@ -24,6 +24,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--splits", type=int, default=None, help="override the number of splits")
     s.add_argument("--out", default="results", help="results root (default: results)")
     s.add_argument("--fresh", action="store_true", help="discard stored entries and start over")
+    s.add_argument("--redo", action="store_true",
+                   help="recompute the selected tasks x models even where stored, keep the rest")
     s.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent JAX compilation cache "
                    "($HYBRID_PPL_CACHE or ~/.cache/hybrid_ppl/jax)")
@@ -67,7 +69,7 @@ def main(argv=None) -> int:
         protocol = dataclasses.replace(protocol, num_splits=args.splits)
     out = Path(args.out) / ("sysid-quick" if args.quick else "sysid")
     sysid.run(args.task, args.models, protocol, out, progress=not args.no_progress,
-              fresh=args.fresh)
+              fresh=args.fresh, redo=args.redo)
     for path in figures.write_all(out):
         print(path)
     return 0

@@ -19,32 +19,48 @@ def is_int(value, low: int) -> bool:
 
 
 class Standardization(NamedTuple):
-    """Per-column statistics of the transition inputs ``[x, u]``: ``loc (D+U,)``, ``scale (D+U,)``.
+    """Per-column statistics of the transition inputs ``[x, u]`` over the training data:
+    ``loc (D+U,)``, ``scale (D+U,)`` and the range ``low, high (D+U,)``.
 
     Data, not spec: they travel with the :class:`~hybrid_ppl.model.Design` and the fit, so one
     compiled program serves every dataset of a shape."""
 
     loc: jax.Array
     scale: jax.Array
+    low: jax.Array
+    high: jax.Array
 
     def __call__(self, v):
         """``(v - loc) / scale`` for ``v (..., D+U)``."""
         return (v - self.loc) / self.scale
 
+    def bound(self, x, margin):
+        """``x (..., D)`` clipped to the training range of the first D columns widened by
+        ``margin`` times its width on each side (``margin`` None: unchanged)."""
+        if margin is None:
+            return x
+        D = x.shape[-1]
+        lo, hi = self.low[:D], self.high[:D]
+        pad = margin * (hi - lo)
+        return jnp.clip(x, lo - pad, hi + pad)
+
     @classmethod
     def identity(cls, dim: int) -> Standardization:
-        return cls(jnp.zeros(dim), jnp.ones(dim))
+        return cls(jnp.zeros(dim), jnp.ones(dim), jnp.full(dim, -jnp.inf), jnp.full(dim, jnp.inf))
 
 
 def standardization(batch: Batch) -> Standardization:
-    """Mean and standard deviation of ``[x_t, u_t]`` over the valid steps (scale 1 where a column
-    is constant). Jittable."""
+    """Mean, standard deviation (1 where a column is constant), minimum and maximum of
+    ``[x_t, u_t]`` over the valid steps. Jittable."""
     v = jnp.concatenate([batch.obs, batch.act], -1)
     w = batch.valid[..., None].astype(v.dtype)
     n = jnp.sum(w)
     loc = jnp.sum(v * w, (0, 1)) / n
     sd = jnp.sqrt(jnp.sum((v - loc) ** 2 * w, (0, 1)) / n)
-    return Standardization(loc, jnp.where(sd > 1e-12, sd, 1.0))
+    valid = batch.valid[..., None]
+    return Standardization(loc, jnp.where(sd > 1e-12, sd, 1.0),
+                           jnp.min(jnp.where(valid, v, jnp.inf), (0, 1)),
+                           jnp.max(jnp.where(valid, v, -jnp.inf), (0, 1)))
 
 
 class Batch(NamedTuple):

@@ -7,6 +7,12 @@ then roll forward H steps feeding the *recorded* future actions ``u_t, ..., u_{t
   next regime under the learned transitions, and the mean of its linear dynamics.
 * ``mean``: propagate the regime belief with the transitions and predict the belief-weighted mean.
 
+Every forecast state is clipped to the training data's range widened by ``clip`` (0.1) of its
+width on each side (:meth:`hybrid_ppl.data.Standardization.bound`; ``clip=None`` leaves it
+unbounded): a regime with unstable dynamics, entered where the data ran out, otherwise drives a
+mode rollout to 1e15 and one such forecast dominates every mean over fits. The environments clip
+their own states, and a forecast inside the range is unchanged.
+
 Everything is vmapped over sequences and start indices and scanned over the horizon.
 """
 
@@ -22,7 +28,8 @@ from . import inference
 from .model import RARHMM, Design
 
 
-def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str):
+def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
+             clip: float | None):
     """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D)."""
 
     def step(carry, u):
@@ -35,6 +42,7 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
         else:
             b = b @ jnp.exp(log_T)
             x = b @ means
+        x = input_stats.bound(x, clip)
         return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
 
     z0 = jnp.argmax(log_belief)
@@ -42,8 +50,9 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
     return xs
 
 
-@partial(jax.jit, static_argnames=("spec", "horizon", "mode"))
-def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "mode"):
+@partial(jax.jit, static_argnames=("spec", "horizon", "mode", "clip"))
+def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "mode",
+                    clip: float | None = 0.1):
     """Forecasts ``(N, T, H, D)``: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t.
 
     Entries whose start precedes the first conditionable step (t < L-1) or whose target lies
@@ -57,7 +66,7 @@ def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
     fut = d.act[:, idx]  # (N, T, H, U)
     roll = jax.vmap(jax.vmap(lambda h, b, u: _rollout(spec, params, d.input_stats, h, b, u,
-                                                      mode)))
+                                                      mode, clip)))
     pred = roll(hist, log_filt, fut)
     t = jnp.arange(T)[:, None]
     ok = (t >= L - 1) & (t + 1 + jnp.arange(H)[None, :] <= d.lengths[:, None, None] - 1)

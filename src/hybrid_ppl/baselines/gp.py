@@ -75,7 +75,7 @@ class Posterior(NamedTuple):
     ``loc, scale (F,)`` standardise ``v = [x, u]``; ``mean_w (D, F + 1)`` maps ``[z, 1]`` to the
     mean ``m(v)``; ``resid_scale (D,)``; ``X (P, F)`` the standardised training inputs;
     ``alpha (D, P)`` = ``(K_d + n_d I)^{-1}`` times the standardised residuals; ``hyper``
-    (:class:`Hyper`, leading ``D``)."""
+    (:class:`Hyper`, leading ``D``); ``low, high (D,)`` the range of the training observations."""
 
     loc: jax.Array
     scale: jax.Array
@@ -84,6 +84,8 @@ class Posterior(NamedTuple):
     X: jax.Array
     alpha: jax.Array
     hyper: Hyper
+    low: jax.Array
+    high: jax.Array
 
 
 # ---- the GP of one output ----------------------------------------------------------------------
@@ -150,16 +152,22 @@ def posterior_mean(post: Posterior, x, u, chunk: int = 64) -> jax.Array:
     return m + f.swapaxes(1, 2).reshape(-1, f.shape[1])[:B] * post.resid_scale
 
 
-@partial(jax.jit, static_argnames="horizon")
-def forecast_posterior(post: Posterior, obs, act, horizon: int) -> jax.Array:
+@partial(jax.jit, static_argnames=("horizon", "clip"))
+def forecast_posterior(post: Posterior, obs, act, horizon: int,
+                       clip: float | None = 0.1) -> jax.Array:
     """``(N, T, H, D)``: ``[n, t, h-1]`` applies the mean h times from ``obs[n, t]`` with the true
-    ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. All N*T starts at once."""
+    ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. All N*T starts at once. Every forecast
+    state is clipped to the training observations' range widened by ``clip`` of it on each
+    side (None: unbounded), as the other models' forecasts."""
     N, T, D = obs.shape
+    lo, hi = post.low, post.high
+    pad = 0.0 if clip is None else clip * (hi - lo)
+    bound = (lambda x: x) if clip is None else (lambda x: jnp.clip(x, lo - pad, hi + pad))
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(horizon)[None, :], 0, T - 1)  # (T, H)
     fut = act[:, idx].reshape(N * T, horizon, -1).swapaxes(0, 1)  # (H, N*T, U)
 
     def step(x, u):
-        x = posterior_mean(post, x, u)
+        x = bound(posterior_mean(post, x, u))
         return x, x
 
     _, xs = jax.lax.scan(step, obs.reshape(N * T, D), fut)  # (H, N*T, D)
@@ -211,7 +219,10 @@ def fit_posteriors(V, Y, subset, mean: str, steps: int, min_noise: float):
     hyper, hist = jax.lax.map(lambda a: fit_hyper(*a, steps, min_noise), (Zm, Rm))
     hyper, hist = jax.tree.map(lambda a: a.reshape((S, D) + a.shape[1:]), (hyper, hist))
     alpha = jax.lax.map(lambda a: jax.vmap(condition, (0, None, 1))(*a), (hyper, Z, Rs))
-    return Posterior(loc, scale, W, rs, Z, alpha, hyper), hist
+    D_ = Y.shape[-1]
+    low = jnp.minimum(V[..., :D_].min(1), Y.min(1))
+    high = jnp.maximum(V[..., :D_].max(1), Y.max(1))
+    return Posterior(loc, scale, W, rs, Z, alpha, hyper, low, high), hist
 
 
 # ---- public API ------------------------------------------------------------------------------
@@ -249,12 +260,15 @@ class GP:
             runs).
         mean: ``"linear"``, ``"constant"`` or ``"delta"``: the fixed mean the GP corrects.
         min_noise: smallest noise variance, a fraction of the residual variance.
+        clip_margin: forecast states stay in the training range widened by this fraction of it
+            on each side (None: unbounded), as every model's forecasts in this library.
     """
 
     subset: int = 400
     steps: int = 20
     mean: str = "linear"
     min_noise: float = 0.03
+    clip_margin: float | None = 0.1
 
     def __post_init__(self):
         if not is_int(self.subset, 2):
@@ -266,6 +280,10 @@ class GP:
         if not (isinstance(self.min_noise, (int, float)) and not isinstance(self.min_noise, bool)
                 and self.min_noise > 0):
             raise ValueError(f"min_noise: expected a positive number, got {self.min_noise!r}")
+        m = self.clip_margin
+        if m is not None and not (isinstance(m, (int, float)) and not isinstance(m, bool)
+                                  and np.isfinite(m) and m >= 0):
+            raise ValueError(f"clip_margin: expected None or a finite number >= 0, got {m!r}")
 
     def fit_many(self, datasets, seed: int = 0) -> list[FittedGP]:
         """Fit every ``(obs (N, T, D), act (N, T, U))`` of ``datasets`` (all of one shape) in one
@@ -361,8 +379,9 @@ class FittedGP:
         if horizon > obs.shape[1] - 1:
             raise ValueError(f"horizon: {horizon} steps ahead leaves no forecast target in "
                              f"sequences of {obs.shape[1]} steps")
+        m = self.spec.clip_margin
         return np.asarray(forecast_posterior(self.posterior, jnp.asarray(obs), jnp.asarray(act),
-                                             int(horizon)))
+                                             int(horizon), None if m is None else float(m)))
 
     def nmse(self, obs, act, horizons=(1,)) -> dict:
         """Protocol NMSE averaged over sequences, ``{h: value}`` (as

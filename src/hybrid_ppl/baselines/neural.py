@@ -40,7 +40,11 @@ Forecasts follow :mod:`hybrid_ppl.baselines`: ``[n, t, h-1]`` predicts ``x_{t+h}
 t, fed the true ``u_t .. u_{t+h-1}``; NaN past the end. FNN iterates its one-step map from the
 true ``x_t``. RNN / LSTM run once over the observed sequence (the hidden state after ``(x_0,
 u_0) .. (x_t, u_t)`` predicts ``x_{t+1}``), then from every start's (hidden state, prediction)
-feed back their own predictions with the true actions, all starts at once.
+feed back their own predictions with the true actions, all starts at once. Every forecast state
+(the fed-back ones too) is clipped to the range of the training observations widened by
+``clip_margin`` (0.1) of it on each side: on the bouncing ball the iterated relu FNN otherwise
+diverged on 23 of 24 splits (h = 100 NMSE ~1e28; 1.5 with the clip); on the pendulum it changes
+no forecast that stays in range.
 
 Training and forecasts run in ``dtype`` (float32 by default: 2.3-2.7x faster than float64 on
 this CPU, and far more precise than the errors measured); data in and forecasts out are float64.
@@ -130,10 +134,13 @@ def _stats(v) -> _Stats:
 
 
 class _Norm(NamedTuple):
-    """Input statistics of ``[x, u]`` and target statistics."""
+    """Input statistics of ``[x, u]``, target statistics, and the range of the training
+    observations ``lo, hi (D,)``."""
 
     inp: _Stats
     out: _Stats
+    lo: jax.Array
+    hi: jax.Array
 
 
 def _inputs(norm: _Norm, x, u):
@@ -150,6 +157,14 @@ def _next(target: str, norm: _Norm, x, y):
     """Next observation from the standardised net output ``y`` at current ``x``."""
     y = y * norm.out.scale + norm.out.loc
     return x + y if target == "delta" else y
+
+
+def _clip(spec, norm: _Norm, x):
+    """``x`` clipped to the training range widened by ``clip_margin`` of it on each side."""
+    if spec.clip_margin is None:
+        return x
+    pad = spec.clip_margin * (norm.hi - norm.lo)
+    return jnp.clip(x, norm.lo - pad, norm.hi + pad)
 
 
 # ---- specs ---------------------------------------------------------------------------------
@@ -174,6 +189,7 @@ class _Spec:
     eval_every: int = 25
     patience: int = 20
     heldback: int = 2
+    clip_margin: float | None = 0.1
     dtype: str = "float32"
 
     def __post_init__(self):
@@ -189,6 +205,10 @@ class _Spec:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
+        m = self.clip_margin
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))
+                              or not (math.isfinite(m) and m >= 0)):
+            raise ValueError(f"clip_margin: expected a non-negative number or None, got {m!r}")
         f = self.final_lr_fraction
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 <= f <= 1:
             raise ValueError(f"final_lr_fraction: expected a number in [0, 1], got {f!r}")
@@ -306,7 +326,8 @@ class LSTM(_Recurrent):
 def _norm(spec: _Spec, obs, act) -> _Norm:
     """Statistics of the inputs at steps 0..T-2 and of the targets, from ``obs (N,T,D)``."""
     v = jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)
-    return _Norm(_stats(v), _stats(_targets(spec.target, obs)))
+    x = obs.reshape(-1, obs.shape[-1])
+    return _Norm(_stats(v), _stats(_targets(spec.target, obs)), x.min(0), x.max(0))
 
 
 def _fnn_loss(net, norm: _Norm, params, x, u, y):
@@ -454,7 +475,7 @@ def _forecast_fnn(spec: FNN, params, norm: _Norm, obs, act, horizon: int):
     net = spec._module(obs.shape[-1])
 
     def step(x, u):
-        x = _next(spec.target, norm, x, net.apply(params, _inputs(norm, x, u)))
+        x = _clip(spec, norm, _next(spec.target, norm, x, net.apply(params, _inputs(norm, x, u))))
         return x, x
 
     _, pred = jax.lax.scan(step, obs, _future_actions(act, 0, horizon))  # (H, N, T, D)
@@ -469,7 +490,7 @@ def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon
 
     def filt(c, xu):
         c, y = net.apply(params, c, _inputs(norm, *xu))
-        return c, (c, _next(spec.target, norm, xu[0], y))
+        return c, (c, _clip(spec, norm, _next(spec.target, norm, xu[0], y)))
 
     xs = (jnp.moveaxis(obs, 1, 0), jnp.moveaxis(act, 1, 0))
     _, (carry, first) = jax.lax.scan(filt, spec._carry((N,)), xs)  # (T, N, ...), (T, N, D)
@@ -479,7 +500,7 @@ def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon
     def step(cx, u):
         c, x = cx
         c, y = net.apply(params, c, _inputs(norm, x, u))
-        x = _next(spec.target, norm, x, y)
+        x = _clip(spec, norm, _next(spec.target, norm, x, y))
         return (c, x), x
 
     _, rest = jax.lax.scan(step, (carry, first), _future_actions(act, 1, horizon - 1))

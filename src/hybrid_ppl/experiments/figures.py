@@ -80,8 +80,10 @@ def write_all(directory, test: str = "test") -> list[Path]:
 
 
 def _label(e: dict) -> str:
-    """``"FNN (64)"``; the GP has one configuration, no size."""
-    return e["model"] if e["model"] == "GP" else f"{e['model']} ({e['size']})"
+    """``"FNN (64)"``; the GP has one configuration, no size. A dagger marks an entry whose
+    forecasts were scored unbounded (stored before forecast clipping)."""
+    name = e["model"] if e["model"] == "GP" else f"{e['model']} ({e['size']})"
+    return name + ("" if "clip" in e else " †")
 
 
 def _fmt(x) -> str:
@@ -123,4 +125,6 @@ def table(results: dict) -> str:
             lines.append(f"| {_label(short)}, 100-step test rollouts | "
                          f"{short['num_params']} | " + " | ".join(cells) + " |")
         lines.append("")
+    if any("clip" not in e for r in results.values() for e in r["entries"].values()):
+        lines.append("† scored before forecast clipping (unbounded forecasts).")
     return "\n".join(lines)

@@ -61,7 +61,9 @@ TASKS = {
 class Protocol:
     """Sizes, seeds and budgets of a study. ``grids[model]`` lists the sizes (K for the HMMs,
     hidden width for the networks, ``0`` for the GP's one configuration); ``ball_k`` replaces the
-    HMM grid on the ball (the paper's K = 2)."""
+    HMM grid on the ball (the paper's K = 2); ``clip``: every model's forecast states stay in
+    the training range widened by this fraction of it (:meth:`hybrid_ppl.FitResult.forecast`;
+    recorded per entry, as entries from before it existed were scored unclipped)."""
 
     num_pool: int = 25
     num_per_split: int = 10
@@ -79,6 +81,7 @@ class Protocol:
         "rarhmm": (3, 5, 7, 9), "arhmm": (3, 5, 7, 9), "fnn": (16, 32, 64, 128, 256, 512),
         "rnn": (16, 32, 64, 128, 256), "lstm": (16, 32, 64, 128), "gp": (0,)})
     ball_k: tuple[int, ...] = (2,)
+    clip: float | None = 0.1
 
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
         if model in ("rarhmm", "arhmm") and task == "ball":
@@ -138,10 +141,11 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
         return EM(ARHMM(size, obs_dim, act_dim), protocol.em_iters, protocol.restarts)
     if model in ("fnn", "rnn", "lstm"):
         from ..baselines import neural
-        return {"fnn": neural.FNN, "rnn": neural.RNN, "lstm": neural.LSTM}[model](width=size)
+        return {"fnn": neural.FNN, "rnn": neural.RNN, "lstm": neural.LSTM}[model](
+            width=size, clip_margin=protocol.clip)
     if model == "gp":
         from ..baselines import gp
-        return gp.GP()
+        return gp.GP(clip_margin=protocol.clip)
     raise ValueError(f"models: unknown model {model!r}; expected some of {MODELS}")
 
 
@@ -168,15 +172,16 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
         n = protocol.short_test_steps
         evals["test100"] = (tobs[:, :n], tact[:, :n])
     scores, eval_s = {k: [] for k in evals}, []
+    clip = {"clip": protocol.clip} if isinstance(spec, EM) else {}  # the baselines' is in spec
     with compile_seconds() as c_eval:
         for f in fits:
             t1 = time.perf_counter()
             for k, (o, a) in evals.items():
-                scores[k].append(f.nmse(o, a, horizons=t.horizons))
+                scores[k].append(f.nmse(o, a, horizons=t.horizons, **clip))
             eval_s.append(time.perf_counter() - t1)
     entry = {
         "model": LABELS[model], "key": model, "size": int(size),
-        "num_params": int(fits[0].num_params),
+        "num_params": int(fits[0].num_params), "clip": protocol.clip,
         "fit_seconds": fit_s, "fit_compile_seconds": c_fit[0],
         "eval_seconds_first": eval_s[0], "eval_compile_seconds": c_eval[0],
         "eval_seconds_median": float(np.median(eval_s[1:] if len(eval_s) > 1 else eval_s)),
@@ -196,6 +201,7 @@ def _protocol_dict(protocol: Protocol, task: str) -> dict:
     d = dataclasses.asdict(protocol)
     d["grids"] = {m: list(protocol.sizes(m, task)) for m in MODELS}
     d.pop("ball_k")
+    d.pop("clip")  # an evaluation setting, stored with each entry
     d["task"] = dataclasses.asdict(TASKS[task])
     return json.loads(json.dumps(d))
 
@@ -213,8 +219,10 @@ def _write(path: Path, result: dict) -> None:
 
 
 def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress: bool = True,
-        fresh: bool = False) -> dict:
-    """Run (or resume) the study; returns ``{task: result dict}`` as written to ``out``."""
+        fresh: bool = False, redo: bool = False) -> dict:
+    """Run (or resume) the study; returns ``{task: result dict}`` as written to ``out``.
+    ``redo``: recompute the selected (task, model, size) entries even where they are stored
+    (the others are kept)."""
     require_x64()
     tasks, models = check_names("tasks", tasks, TASKS), check_names("models", models, MODELS)
     out = Path(out)
@@ -241,7 +249,7 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     data = {}
     for t, m, s in units:
         key = f"{m}/{s}"
-        if key in results[t]["entries"]:
+        if key in results[t]["entries"] and not redo:
             if bar is not None:
                 bar.update(protocol.num_splits)
             continue

@@ -96,14 +96,19 @@ class FitResult:
                                                   d.lengths))
 
     # ---- forecasting -----------------------------------------------------------------------
-    def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None):
+    def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
+                 clip: float | None = 0.1):
         """(N, T, H, D) forecasts; ``[n, t, h-1]`` predicts ``x_{t+h}`` from the belief at t
-        (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean"."""
-        return self._forecast(self._design(obs, act, lengths), horizon, mode)
+        (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean". ``clip``: forecast
+        states stay in the training range widened by this fraction of it (None: unbounded)."""
+        return self._forecast(self._design(obs, act, lengths), horizon, mode, clip)
 
-    def _forecast(self, d, horizon, mode):
+    def _forecast(self, d, horizon, mode, clip):
         if mode not in ("mode", "mean"):
             raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
+        if clip is not None and not (isinstance(clip, (int, float)) and not isinstance(clip, bool)
+                                     and np.isfinite(clip) and clip >= 0):
+            raise ValueError(f"clip: expected None or a finite number >= 0, got {clip!r}")
         if not is_int(horizon, 1):
             raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
         first = self.spec.dynamics.lags - 1  # the first start a forecast can condition on
@@ -112,16 +117,18 @@ class FitResult:
             raise ValueError(f"horizon: {horizon} steps ahead leaves no forecast target in "
                              f"sequences of at most {longest} steps (lags "
                              f"{self.spec.dynamics.lags})")
-        return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode))
+        return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode,
+                                                    None if clip is None else float(clip)))
 
-    def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None):
-        """Protocol NMSE averaged over sequences: ``{h: value}``."""
+    def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
+             clip: float | None = 0.1):
+        """Protocol NMSE averaged over sequences: ``{h: value}`` (``clip`` as :meth:`forecast`)."""
         horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
         if not horizons or not all(is_int(h, 1) for h in horizons):
             raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
         horizons = [int(h) for h in horizons]
         d = self._design(obs, act, lengths)
-        pred = self._forecast(d, max(horizons), mode)
+        pred = self._forecast(d, max(horizons), mode, clip)
         per_seq = _forecast.nmse(d.obs, pred, np.asarray(d.lengths), horizons,
                                  self.spec.dynamics.lags - 1)
         return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
@@ -183,8 +190,12 @@ class FitResult:
                                  f"library reads {_FORMAT!r}")
             params = {k[len("param:"):]: jnp.asarray(f[k]) for k in f.files
                       if k.startswith("param:")}
-            stats = Standardization(jnp.asarray(f["input_stats:loc"]),
-                                    jnp.asarray(f["input_stats:scale"]))
+            loc = jnp.asarray(f["input_stats:loc"])
+            inf = jnp.full(loc.shape, jnp.inf)  # files from before the range was stored
+            stats = Standardization(
+                loc, jnp.asarray(f["input_stats:scale"]),
+                *(jnp.asarray(f[f"input_stats:{k}"]) if f"input_stats:{k}" in f.files else s
+                  for k, s in (("low", -inf), ("high", inf))))
             return cls(spec=_from_json(meta["spec"]), params=params, history=f["history"],
                        method=meta["method"], converged=meta["converged"],
                        seconds=meta["seconds"], objectives=f["objectives"],
