@@ -331,7 +331,10 @@ def Polynomial(degree: int = 2, **kw) -> Recurrent:  # noqa: N802
 
 
 def Neural(hidden: tuple[int, ...] = (24,), **kw) -> Recurrent:  # noqa: N802
-    """Recurrent transitions through an MLP (flax, registered with ``random_flax_module``)."""
+    """Recurrent transitions through an MLP (flax, registered with ``random_flax_module``).
+    For rare, sharp switches (the pendulum's angle wrap) ``num_steps=100, weight_scale=10``
+    forecasts better at ~4x the cost per EM iteration and a lower held-out likelihood
+    (``benchmarks/README.md``); the system-identification study uses it."""
     if isinstance(hidden, list):
         hidden = tuple(hidden)
     return Recurrent(kind="neural", hidden=hidden, **kw)

@@ -57,6 +57,8 @@ class Protocol:
 
     num_states: int = 5
     hidden: int = 16  # the link's width; 24 (the identification study's) succeeded equally
+    link_steps: int = 20  # the link's Adam steps per M-step and weight prior std: the values
+    link_scale: float = 1.0  # the committed results were fitted with (not Neural's defaults)
     observation: str = "trig"
     num_demos: int = 50
     em_iters: int = 100
@@ -139,7 +141,9 @@ def spec(system: str, family: str, protocol: Protocol) -> RARHMM:
         raise ValueError(f"family: expected one of {tuple(FAMILIES)}, got {family!r}")
     sys_ = envs.get_system(system)
     D = sys_.OBS_DIMS[protocol.observation]
-    return RARHMM(protocol.num_states, D, sys_.ACT_DIM, transitions=Neural((protocol.hidden,)),
+    link = Neural((protocol.hidden,), num_steps=protocol.link_steps,
+                  weight_scale=protocol.link_scale)
+    return RARHMM(protocol.num_states, D, sys_.ACT_DIM, transitions=link,
                   controls=FAMILIES[family])
 
 

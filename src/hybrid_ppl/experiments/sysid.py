@@ -61,9 +61,12 @@ TASKS = {
 class Protocol:
     """Sizes, seeds and budgets of a study. ``grids[model]`` lists the sizes (K for the HMMs,
     hidden width for the networks, ``0`` for the GP's one configuration); ``ball_k`` replaces the
-    HMM grid on the ball (the paper's K = 2); ``clip``: every model's forecast states stay in
-    the training range widened by this fraction of it (:meth:`hybrid_ppl.FitResult.forecast`;
-    recorded per entry, as entries from before it existed were scored unclipped)."""
+    HMM grid on the ball (the paper's K = 2); ``link_steps, link_scale``: the rAR-HMM's neural
+    link, Adam steps per M-step and weight prior std (not the library's 20 and 1: chosen on
+    independent data draws, ``benchmarks/README.md``); ``clip``: every model's forecast states
+    stay in the training range widened by this fraction of it
+    (:meth:`hybrid_ppl.FitResult.forecast`; recorded per entry, as entries from before it
+    existed were scored unclipped)."""
 
     num_pool: int = 25
     num_per_split: int = 10
@@ -81,6 +84,8 @@ class Protocol:
         "rarhmm": (3, 5, 7, 9), "arhmm": (3, 5, 7, 9), "fnn": (16, 32, 64, 128, 256, 512),
         "rnn": (16, 32, 64, 128, 256), "lstm": (16, 32, 64, 128), "gp": (0,)})
     ball_k: tuple[int, ...] = (2,)
+    link_steps: int = 100
+    link_scale: float = 10.0
     clip: float | None = 0.1
 
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
@@ -135,8 +140,10 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
     """The spec of one (model, size): an object with ``fit_many(datasets, seed)``."""
     t = TASKS[task]
     if model == "rarhmm":
-        return EM(RARHMM(size, obs_dim, act_dim, transitions=Neural(hidden=(t.hidden,))),
-                  protocol.em_iters, protocol.restarts)
+        link = Neural((t.hidden,), num_steps=protocol.link_steps,
+                      weight_scale=protocol.link_scale)
+        return EM(RARHMM(size, obs_dim, act_dim, transitions=link), protocol.em_iters,
+                  protocol.restarts)
     if model == "arhmm":
         return EM(ARHMM(size, obs_dim, act_dim), protocol.em_iters, protocol.restarts)
     if model in ("fnn", "rnn", "lstm"):
