@@ -110,3 +110,14 @@ def test_bad_input(study, tmp_path):
 def test_cli_defaults():
     args = cli._parser().parse_args(["sysid", "--quick"])
     assert args.task == list(sysid.TASKS) and args.models == list(sysid.MODELS) and args.quick
+
+
+def test_cli_paper_runs_both_studies(monkeypatch):
+    calls, real = [], cli.main
+    monkeypatch.setattr(cli, "main", lambda argv=None: calls.append(argv) or 0)
+    assert real(["paper", "--quick", "--out", "elsewhere", "--no-cache"]) == 0
+    flags = ["--out", "elsewhere", "--quick", "--no-cache"]
+    assert calls == [["sysid", *flags], ["distill", *flags]]
+    for argv in calls:  # each is a valid command line of its study with the same settings
+        args = cli._parser().parse_args(argv)
+        assert args.quick and args.out == "elsewhere" and args.no_cache

@@ -1,5 +1,6 @@
-"""Command line: ``hybrid-ppl sysid [--task ...] [--models ...] [--quick] [--out results]`` and
-``hybrid-ppl distill [--system ...] [--expert ...] [--quick] [--out results]``."""
+"""Command line: ``hybrid-ppl paper [--quick] [--out results]`` (both studies: every number and
+figure of the paper), ``hybrid-ppl sysid [--task ...] [--models ...] [--quick] [--out results]``
+and ``hybrid-ppl distill [--system ...] [--expert ...] [--quick] [--out results]``."""
 
 from __future__ import annotations
 
@@ -30,6 +31,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="do not use the persistent JAX compilation cache "
                    "($HYBRID_PPL_CACHE or ~/.cache/hybrid_ppl/jax)")
     s.add_argument("--no-progress", action="store_true")
+    p = sub.add_parser("paper", help="both studies: every table, number and figure of the paper",
+                       description="hybrid-ppl sysid, then hybrid-ppl distill, with all their "
+                       "defaults (all tasks, models, systems, experts). Resumes.")
+    p.add_argument("--quick", action="store_true", help="both studies' quick modes")
+    p.add_argument("--out", default="results", help="results root (default: results)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent JAX compilation cache")
+    p.add_argument("--no-progress", action="store_true")
     d = sub.add_parser("distill", help="policy distillation (paper Figures 4-5, success rates)",
                        description="Fit the closed-loop rAR-HMM to each expert's demonstrations "
                        "for each controller family, evaluate the hybrid policy on fresh "
@@ -60,6 +69,10 @@ def main(argv=None) -> int:
     config.enable_x64()
     if not args.no_cache:
         config.enable_compilation_cache()
+    if args.command == "paper":
+        flags = ["--out", args.out] + ["--quick"] * args.quick + \
+            ["--no-progress"] * args.no_progress + ["--no-cache"] * args.no_cache
+        return main(["sysid", *flags]) or main(["distill", *flags])
     if args.command == "distill":
         return _distill(args)
     from .experiments import figures, sysid
