@@ -182,7 +182,8 @@ def test_forecast_several_regimes_matches_numpy_rollout(switching_data, L, mode)
 
 def test_forecast_clips_to_the_training_range(switching_data):
     """With an explosive regime the unbounded mode rollout leaves the data's range, and the
-    default one is the numpy rollout clipped at every step to the range widened by 10 %."""
+    default one is the numpy rollout clipped at every step to the range widened by its width
+    on each side."""
     p, seqs = switching_data[1]
     p = dict(p)
     p["dyn_weights"] = p["dyn_weights"] * 3.0  # every regime unstable
@@ -193,7 +194,7 @@ def test_forecast_clips_to_the_training_range(switching_data):
     fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
                        history=np.zeros(1), input_stats=stats)
     lo, hi = np.asarray(stats.low[:D]), np.asarray(stats.high[:D])
-    lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+    lo, hi = lo - (hi - lo), hi + (hi - lo)
     H = 8
     free = fit.forecast(obs, act, horizon=H, clip=None)
     assert np.nanmax(np.abs(free)) > 10 * np.abs(np.concatenate(obs)).max()

@@ -7,11 +7,13 @@ then roll forward H steps feeding the *recorded* future actions ``u_t, ..., u_{t
   next regime under the learned transitions, and the mean of its linear dynamics.
 * ``mean``: propagate the regime belief with the transitions and predict the belief-weighted mean.
 
-Every forecast state is clipped to the training data's range widened by ``clip`` (0.1) of its
+Every forecast state is clipped to the training data's range widened by ``clip`` (1.0) times its
 width on each side (:meth:`hybrid_ppl.data.Standardization.bound`; ``clip=None`` leaves it
 unbounded): a regime with unstable dynamics, entered where the data ran out, otherwise drives a
-mode rollout to 1e15 and one such forecast dominates every mean over fits. The environments clip
-their own states, and a forecast inside the range is unchanged.
+mode rollout to 1e15 and one such forecast dominates every mean over fits. The margin is wide
+because test states legitimately leave the training range (cart-pole: by up to 0.4 of its width
+in the study's data; a 10 % margin cut those and made one-step forecasts 10x worse). The
+environments clip their own states, and a forecast inside the range is unchanged.
 
 Everything is vmapped over sequences and start indices and scanned over the horizon.
 """
@@ -52,7 +54,7 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
 
 @partial(jax.jit, static_argnames=("spec", "horizon", "mode", "clip"))
 def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "mode",
-                    clip: float | None = 0.1):
+                    clip: float | None = 1.0):
     """Forecasts ``(N, T, H, D)``: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t.
 
     Entries whose start precedes the first conditionable step (t < L-1) or whose target lies

@@ -154,7 +154,7 @@ def posterior_mean(post: Posterior, x, u, chunk: int = 64) -> jax.Array:
 
 @partial(jax.jit, static_argnames=("horizon", "clip"))
 def forecast_posterior(post: Posterior, obs, act, horizon: int,
-                       clip: float | None = 0.1) -> jax.Array:
+                       clip: float | None = 1.0) -> jax.Array:
     """``(N, T, H, D)``: ``[n, t, h-1]`` applies the mean h times from ``obs[n, t]`` with the true
     ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. All N*T starts at once. Every forecast
     state is clipped to the training observations' range widened by ``clip`` of it on each
@@ -268,7 +268,7 @@ class GP:
     steps: int = 20
     mean: str = "linear"
     min_noise: float = 0.03
-    clip_margin: float | None = 0.1
+    clip_margin: float | None = 1.0
 
     def __post_init__(self):
         if not is_int(self.subset, 2):

@@ -42,9 +42,9 @@ true ``x_t``. RNN / LSTM run once over the observed sequence (the hidden state a
 u_0) .. (x_t, u_t)`` predicts ``x_{t+1}``), then from every start's (hidden state, prediction)
 feed back their own predictions with the true actions, all starts at once. Every forecast state
 (the fed-back ones too) is clipped to the range of the training observations widened by
-``clip_margin`` (0.1) of it on each side: on the bouncing ball the iterated relu FNN otherwise
-diverged on 23 of 24 splits (h = 100 NMSE ~1e28; 1.5 with the clip); on the pendulum it changes
-no forecast that stays in range.
+``clip_margin`` (1.0) times its width on each side: on the bouncing ball the iterated relu FNN
+otherwise diverged on 23 of 24 splits (h = 100 NMSE ~1e28); a forecast that stays in range is
+unchanged.
 
 Training and forecasts run in ``dtype`` (float32 by default: 2.3-2.7x faster than float64 on
 this CPU, and far more precise than the errors measured); data in and forecasts out are float64.
@@ -189,7 +189,7 @@ class _Spec:
     eval_every: int = 25
     patience: int = 20
     heldback: int = 2
-    clip_margin: float | None = 0.1
+    clip_margin: float | None = 1.0
     dtype: str = "float32"
 
     def __post_init__(self):

@@ -86,7 +86,7 @@ class Protocol:
     ball_k: tuple[int, ...] = (2,)
     link_steps: int = 100
     link_scale: float = 10.0
-    clip: float | None = 0.1
+    clip: float | None = 1.0
 
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
         if model in ("rarhmm", "arhmm") and task == "ball":

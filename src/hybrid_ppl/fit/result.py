@@ -97,7 +97,7 @@ class FitResult:
 
     # ---- forecasting -----------------------------------------------------------------------
     def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
-                 clip: float | None = 0.1):
+                 clip: float | None = 1.0):
         """(N, T, H, D) forecasts; ``[n, t, h-1]`` predicts ``x_{t+h}`` from the belief at t
         (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean". ``clip``: forecast
         states stay in the training range widened by this fraction of it (None: unbounded)."""
@@ -121,7 +121,7 @@ class FitResult:
                                                     None if clip is None else float(clip)))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
-             clip: float | None = 0.1):
+             clip: float | None = 1.0):
         """Protocol NMSE averaged over sequences: ``{h: value}`` (``clip`` as :meth:`forecast`)."""
         horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
         if not horizons or not all(is_int(h, 1) for h in horizons):
