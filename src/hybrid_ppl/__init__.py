@@ -21,6 +21,8 @@ from hybrid_ppl.fit.mcmc import SamplerWarning  # noqa: E402
 from hybrid_ppl.fit.relabel import permute_params, relabel_draws, relabel_posterior  # noqa: E402
 from hybrid_ppl.control import HybridController  # noqa: E402
 from hybrid_ppl.model import ARHMM, RARHMM  # noqa: E402
+from hybrid_ppl import predictive  # noqa: E402
+from hybrid_ppl.predictive import coverage, forecast_bands, forecast_draws  # noqa: E402
 from hybrid_ppl import selection  # noqa: E402
 from hybrid_ppl.selection import Comparison, compare_models, plot_comparison  # noqa: E402
 
@@ -33,8 +35,9 @@ __all__ = [
     "ARHMM", "AutoRegressive", "Comparison", "FitResult", "GaussianRegression",
     "HybridController", "InitialState",
     "LinearFeedback", "RARHMM", "Recurrent", "SamplerWarning", "Stationary", "compare_models",
-    "components", "controls", "dynamics",
+    "components", "controls", "coverage", "dynamics",
     "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map",
-    "fit_nuts", "inference", "permute_params", "plot_comparison", "relabel_draws",
+    "fit_nuts", "forecast_bands", "forecast_draws", "inference", "permute_params",
+    "plot_comparison", "predictive", "relabel_draws",
     "relabel_posterior", "require_x64", "selection", "transitions",
 ]
