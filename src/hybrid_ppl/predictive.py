@@ -39,7 +39,7 @@ DEFAULT_TRAJECTORIES = 1000  # per start, when num_samples_per_draw is not given
 def forecast_draws(model, obs, act=None, *, horizon: int = 1, draws=None,
                    num_samples_per_draw: int | None = None, num_draws: int | None = None,
                    seed: int = 0, lengths=None, input_stats=None,
-                   clip: float | None = 0.1) -> np.ndarray:
+                   clip: float | None = 1.0) -> np.ndarray:
     """Sampled h-step forecasts ``(S, N, T, H, D)``: ``[s, n, t, h-1]`` is a draw of ``x_{t+h}``
     given ``x_{0:t}`` and the recorded actions (NaN where t < lags-1 or ``t+h`` is past the end
     of sequence n, as :meth:`FitResult.forecast`).
