@@ -35,18 +35,22 @@ class Standardization(NamedTuple):
         return (v - self.loc) / self.scale
 
     def bound(self, x, margin):
-        """``x (..., D)`` clipped to the training range of the first D columns widened by
-        ``margin`` times its width on each side (``margin`` None: unchanged)."""
-        if margin is None:
-            return x
+        """``x (..., D)`` in the training range of the first D columns (:func:`bounded`)."""
         D = x.shape[-1]
-        lo, hi = self.low[:D], self.high[:D]
-        pad = margin * (hi - lo)
-        return jnp.clip(x, lo - pad, hi + pad)
+        return bounded(x, self.low[:D], self.high[:D], margin)
 
     @classmethod
     def identity(cls, dim: int) -> Standardization:
         return cls(jnp.zeros(dim), jnp.ones(dim), jnp.full(dim, -jnp.inf), jnp.full(dim, jnp.inf))
+
+
+def bounded(x, low, high, margin):
+    """``x`` clipped to ``[low, high]`` widened by ``margin`` times its width on each side
+    (``margin`` None: unchanged): how every forecast in the library stays near its data."""
+    if margin is None:
+        return x
+    pad = margin * (high - low)
+    return jnp.clip(x, low - pad, high + pad)
 
 
 def standardization(batch: Batch) -> Standardization:

@@ -53,7 +53,7 @@ from tinygp import GaussianProcess, kernels, transforms
 
 from .. import forecast as _forecast
 from ..config import require_x64
-from ..data import is_int
+from ..data import bounded, is_int
 from ..optim import lbfgs_step
 
 MEANS = ("linear", "constant", "delta")
@@ -160,14 +160,11 @@ def forecast_posterior(post: Posterior, obs, act, horizon: int,
     state is clipped to the training observations' range widened by ``clip`` of it on each
     side (None: unbounded), as the other models' forecasts."""
     N, T, D = obs.shape
-    lo, hi = post.low, post.high
-    pad = 0.0 if clip is None else clip * (hi - lo)
-    bound = (lambda x: x) if clip is None else (lambda x: jnp.clip(x, lo - pad, hi + pad))
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(horizon)[None, :], 0, T - 1)  # (T, H)
     fut = act[:, idx].reshape(N * T, horizon, -1).swapaxes(0, 1)  # (H, N*T, U)
 
     def step(x, u):
-        x = bound(posterior_mean(post, x, u))
+        x = bounded(posterior_mean(post, x, u), post.low, post.high, clip)
         return x, x
 
     _, xs = jax.lax.scan(step, obs.reshape(N * T, D), fut)  # (H, N*T, D)

@@ -65,7 +65,7 @@ import optax
 
 from .. import forecast as _forecast
 from ..config import require_x64
-from ..data import is_int
+from ..data import bounded, is_int
 
 _ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "gelu": nn.gelu, "elu": nn.elu}
 _CELLS = {"simple": nn.SimpleCell, "lstm": nn.OptimizedLSTMCell}
@@ -160,11 +160,8 @@ def _next(target: str, norm: _Norm, x, y):
 
 
 def _clip(spec, norm: _Norm, x):
-    """``x`` clipped to the training range widened by ``clip_margin`` of it on each side."""
-    if spec.clip_margin is None:
-        return x
-    pad = spec.clip_margin * (norm.hi - norm.lo)
-    return jnp.clip(x, norm.lo - pad, norm.hi + pad)
+    """``x`` kept near the training range (:func:`hybrid_ppl.data.bounded`)."""
+    return bounded(x, norm.lo, norm.hi, spec.clip_margin)
 
 
 # ---- specs ---------------------------------------------------------------------------------
