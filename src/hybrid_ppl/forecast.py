@@ -30,6 +30,14 @@ from . import inference
 from .model import RARHMM, Design
 
 
+def check_clip(clip) -> float | None:
+    """``clip`` validated (None or a finite number >= 0), as a float for the compiled programs."""
+    if clip is not None and not (isinstance(clip, (int, float)) and not isinstance(clip, bool)
+                                 and np.isfinite(clip) and clip >= 0):
+        raise ValueError(f"clip: expected None or a finite number >= 0, got {clip!r}")
+    return None if clip is None else float(clip)
+
+
 def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
              clip: float | None):
     """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D)."""

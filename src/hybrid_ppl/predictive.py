@@ -31,6 +31,7 @@ import numpy as np
 from . import inference
 from .data import Standardization, is_int
 from .fit.result import FitResult
+from .forecast import check_clip
 from .model import RARHMM, Design, compiled_design
 
 DEFAULT_TRAJECTORIES = 1000  # per start, when num_samples_per_draw is not given
@@ -85,12 +86,12 @@ def forecast_draws(model, obs, act=None, *, horizon: int = 1, draws=None,
                          f"{num_samples_per_draw!r}")
     if not is_int(seed, 0):
         raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
-    _check_clip(clip)
+    clip = check_clip(clip)
     d = compiled_design(spec)(spec.batch(obs, act, lengths), stats)
     _check_horizon(spec, d, horizon)
     out = _sample_design(spec, {k: jnp.asarray(v) for k, v in draws.items()}, d,
                          jax.random.key(seed), int(horizon), int(num_samples_per_draw),
-                         None if clip is None else float(clip))
+                         clip)
     out = np.asarray(out)
     return out.reshape((-1,) + out.shape[2:])
 
@@ -254,12 +255,6 @@ def _draws(spec: RARHMM, draws) -> dict:
     if not all(np.all(np.isfinite(v)) for v in got.values()):
         raise ValueError("draws: contain NaN or Inf")
     return {k: v.reshape((-1,) + want[k]) for k, v in got.items()}
-
-
-def _check_clip(clip):
-    if clip is not None and not (isinstance(clip, (int, float)) and not isinstance(clip, bool)
-                                 and np.isfinite(clip) and clip >= 0):
-        raise ValueError(f"clip: expected None or a finite number >= 0, got {clip!r}")
 
 
 def _check_horizon(spec: RARHMM, d: Design, horizon):

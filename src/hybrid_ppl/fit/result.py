@@ -106,9 +106,7 @@ class FitResult:
     def _forecast(self, d, horizon, mode, clip):
         if mode not in ("mode", "mean"):
             raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
-        if clip is not None and not (isinstance(clip, (int, float)) and not isinstance(clip, bool)
-                                     and np.isfinite(clip) and clip >= 0):
-            raise ValueError(f"clip: expected None or a finite number >= 0, got {clip!r}")
+        clip = _forecast.check_clip(clip)
         if not is_int(horizon, 1):
             raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
         first = self.spec.dynamics.lags - 1  # the first start a forecast can condition on
@@ -118,7 +116,7 @@ class FitResult:
                              f"sequences of at most {longest} steps (lags "
                              f"{self.spec.dynamics.lags})")
         return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode,
-                                                    None if clip is None else float(clip)))
+                                                    clip))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0):
