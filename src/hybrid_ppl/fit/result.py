@@ -4,7 +4,9 @@ save/load and export to ArviZ."""
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
+import warnings
 from dataclasses import dataclass
 from functools import partial
 
@@ -54,6 +56,12 @@ class FitResult:
     @property
     def objective(self) -> float:
         return float(self.history[-1])
+
+    @property
+    def m_steps(self) -> dict[str, str]:
+        """How EM maximises each block of this spec: closed form or gradient steps
+        (:attr:`RARHMM.m_steps`)."""
+        return self.spec.m_steps
 
     @property
     def num_params(self) -> int:
@@ -166,11 +174,23 @@ class FitResult:
         return {k: np.asarray(v) for k, v in out.items()}
 
     def save(self, path) -> None:
-        """npz with every parameter (bit-exact), the history and the spec as JSON."""
+        """npz with every parameter (bit-exact), the history and the spec as JSON.
+
+        The library's classes are stored by name, any other (a subclass of a component or a
+        prior) by its import path ``module:qualname``, which :meth:`load` imports: such a class
+        must be importable by that name (not local to a function; one defined in a notebook or
+        script loads only where it is defined again), and every dataclass field of the spec a
+        JSON value (number, string, bool, None, tuple); a ``ValueError`` says which is not."""
         arrays = {f"param:{k}": np.asarray(v) for k, v in self.params.items()}
         arrays.update({f"input_stats:{k}": np.asarray(v)
                        for k, v in self.input_stats._asdict().items()})
-        meta = {"spec": _to_json(self.spec), "method": self.method, "converged": self.converged,
+        spec = _to_json(self.spec)  # raises (before writing) on what a file cannot hold
+        if main := _main_classes(spec):
+            warnings.warn(f"save: {', '.join(main)} defined in __main__ (a script or a "
+                          "notebook): the file loads only where they are defined again before "
+                          f"FitResult.load; to load it anywhere, {_LOADABLE}", UserWarning,
+                          stacklevel=2)
+        meta = {"spec": spec, "method": self.method, "converged": self.converged,
                 "seconds": self.seconds, "format": _FORMAT}
         with open(path, "wb") as f:  # exactly this path (np.savez would append .npz)
             np.savez(f, history=self.history, meta=json.dumps(meta),
@@ -179,7 +199,8 @@ class FitResult:
 
     @classmethod
     def load(cls, path) -> FitResult:
-        """Inverse of :meth:`save` (bit-exact, float64)."""
+        """Inverse of :meth:`save` (bit-exact, float64). Imports the modules that define the
+        spec's classes outside this library (only dataclasses are built from a file)."""
         require_x64()
         with np.load(path, allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
@@ -215,7 +236,14 @@ def to_datatree(spec: RARHMM, draws: dict, groups: dict | None = None):
     import arviz as az
 
     post = {_var_name(k): np.asarray(v) for k, v in draws.items()}
-    dims = {_var_name(k): _dims(k, np.shape(v)[2:]) for k, v in draws.items()}
+    sizes = {"state": spec.num_states}  # a named dim has one size across sites
+    dims = {}
+    for k, v in draws.items():
+        shape = np.shape(v)[2:]
+        named = _dims(k, shape)
+        if any(sizes.setdefault(n, s) != s for n, s in zip(named, shape, strict=True)):
+            named = _generic_dims(k, shape)  # e.g. a user's site that reuses a known name
+        dims[_var_name(k)] = named
     dims["trajectory"] = ["sequence"]
     dims["relabel_permutation"] = ["state"]  # sample_stats of a relabelled fit_nuts run
     tree = az.from_dict({"posterior": post, **(groups or {})}, dims=dims,
@@ -230,6 +258,9 @@ def _var_name(site: str) -> str:
 
 
 def _dims(site: str, shape) -> list[str]:
+    """Named dims of a site's value (no chain/draw axes); sites this table does not know (e.g.
+    a user's prior's extra sites), or whose number of dims differs from its entry, get generic
+    ``{site}_dim_{i}`` names."""
     table = {
         "init_probs": ["state"],
         "init_weights": ["state", "obs_dim", "init_feature"],
@@ -248,8 +279,12 @@ def _dims(site: str, shape) -> list[str]:
         "trans_net/out.kernel": [f"{_var_name('trans_net/out.kernel')}_dim_0", "state_to"],
         "trans_net/out.bias": ["state_to"],
     }
-    if site in table:
+    if site in table and len(table[site]) == len(shape):
         return table[site]
+    return _generic_dims(site, shape)
+
+
+def _generic_dims(site: str, shape) -> list[str]:
     return [f"{_var_name(site)}_dim_{i}" for i in range(len(shape))]
 
 
@@ -318,25 +353,95 @@ def _sample(spec: RARHMM, params, input_stats, keys, act):
 
 
 # ---- spec (de)serialisation ------------------------------------------------------------------
+# The library's classes are stored by name (the format's first form); any other class -- a user's
+# subclass of a component or prior -- by its import path "module:qualname", imported on load.
 _CLASSES = {c.__name__: c for c in (
     RARHMM, components.AutoRegressive, components.InitialState, components.GaussianRegression,
     components.LinearFeedback, components.Stationary, components.Recurrent,
 )}
+_JSON_SCALARS = (type(None), bool, int, float, str)
+_LOADABLE = ("define it at the top level of an importable module (a .py file on the Python "
+             "path, not a notebook or a function body) and import it from there")
 
 
-def _to_json(obj):
-    if dataclasses.is_dataclass(obj):
-        return {"__class__": type(obj).__name__,
-                **{f.name: _to_json(getattr(obj, f.name)) for f in dataclasses.fields(obj)}}
-    if isinstance(obj, tuple):
-        return {"__tuple__": [_to_json(v) for v in obj]}
+def _class_ref(cls, where: str) -> str:
+    if _CLASSES.get(cls.__name__) is cls:
+        return cls.__name__
+    ref = f"{cls.__module__}:{cls.__qualname__}"
+    if "<locals>" in cls.__qualname__ or _resolve(cls.__module__, cls.__qualname__) is not cls:
+        raise ValueError(f"{where}: the class {ref} cannot be imported by name, so a saved "
+                         f"FitResult could not be loaded; {_LOADABLE}")
+    return ref
+
+
+def _main_classes(obj) -> list[str]:
+    """The classes of a JSON spec that were defined in ``__main__``."""
+    if isinstance(obj, dict):
+        own = [obj["__class__"]] if str(obj.get("__class__", "")).startswith("__main__:") else []
+        return own + [c for v in obj.values() for c in _main_classes(v)]
+    if isinstance(obj, list):
+        return [c for v in obj for c in _main_classes(v)]
+    return []
+
+
+def _resolve(module: str, qualname: str):
+    """The object ``module:qualname`` names, or None where it cannot be imported."""
+    try:
+        obj = importlib.import_module(module)
+    except ImportError:
+        return None
+    for part in qualname.split("."):
+        obj = getattr(obj, part, None)
     return obj
 
 
-def _from_json(obj):
+def _to_json(obj, where: str = "spec"):
+    """A spec (frozen dataclasses of JSON scalars and tuples) as JSON; ``where`` names the field
+    for error messages."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {"__class__": _class_ref(type(obj), where),
+                **{f.name: _to_json(getattr(obj, f.name), f"{where}.{f.name}")
+                   for f in dataclasses.fields(obj) if f.init}}
+    if isinstance(obj, tuple) and not hasattr(obj, "_fields"):
+        return {"__tuple__": [_to_json(v, f"{where}[{i}]") for i, v in enumerate(obj)]}
+    if isinstance(obj, np.generic) and isinstance(obj.item(), _JSON_SCALARS):
+        return obj.item()
+    if isinstance(obj, _JSON_SCALARS):
+        return obj
+    raise ValueError(f"{where}: a {type(obj).__module__}.{type(obj).__qualname__} cannot be "
+                     "saved; FitResult.save stores the spec as JSON, so every field of a "
+                     "component must be a number, string, bool, None, tuple or a dataclass of "
+                     "those. Build the object from such fields inside the component's methods "
+                     "(e.g. a distribution from its parameters in `sample`), or make it a class "
+                     "attribute rather than a dataclass field")
+
+
+def _from_json(obj, where: str = "spec"):
     if isinstance(obj, dict) and "__class__" in obj:
-        cls = _CLASSES[obj["__class__"]]
-        return cls(**{k: _from_json(v) for k, v in obj.items() if k != "__class__"})
+        cls = _load_class(obj["__class__"], where)
+        return cls(**{k: _from_json(v, f"{where}.{k}") for k, v in obj.items()
+                      if k != "__class__"})
     if isinstance(obj, dict) and "__tuple__" in obj:
-        return tuple(_from_json(v) for v in obj["__tuple__"])
+        return tuple(_from_json(v, f"{where}[{i}]") for i, v in enumerate(obj["__tuple__"]))
     return obj
+
+
+def _load_class(ref: str, where: str):
+    if ":" not in ref:
+        if ref not in _CLASSES:
+            raise ValueError(f"{where}: unknown class {ref!r} (this library stores "
+                             f"{sorted(_CLASSES)} by name and any other class as module:qualname)")
+        return _CLASSES[ref]
+    module, qualname = ref.split(":", 1)
+    cls = _resolve(module, qualname)
+    if cls is None:
+        if module == "__main__":
+            hint = (f"it was defined in a script or a notebook (__main__): define {qualname} "
+                    f"there before loading; to make such files loadable anywhere, {_LOADABLE}")
+        else:
+            hint = f"check that {module} is importable here and still defines {qualname}"
+        raise ValueError(f"{where}: the file's class {ref} cannot be imported ({hint})")
+    # only dataclasses are built from a file's fields (the file names what gets imported)
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise ValueError(f"{where}: {ref} is not a dataclass, so it is not a spec component")
+    return cls

@@ -1,0 +1,164 @@
+"""The public boundary: user components through save/load and ArviZ, the FitResult repr, and an
+import of the library that leaves gymnasium alone."""
+
+import dataclasses
+import json
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+import pytest
+
+import hybrid_ppl as hp
+from hybrid_ppl.fit.result import _to_json
+
+
+# ---- user components (module level: importable as test_boundary:<name>)
+class SharedMeanPrior(hp.GaussianRegression):
+    """A hierarchical prior: every regime's weights are centred on one shared mean (an extra
+    site ``{prefix}_shared_mean (D, F)``)."""
+
+    def sample(self, prefix, num_states, out_dim, in_dim, noise_level=None):
+        mean = numpyro.sample(f"{prefix}_shared_mean",
+                              dist.Normal(0.0, 1.0).expand([out_dim, in_dim]).to_event(2))
+        out = super().sample(prefix, num_states, out_dim, in_dim, noise_level)
+        return out | {f"{prefix}_shared_mean": mean}
+
+
+@dataclasses.dataclass(frozen=True)
+class DampedStationary(hp.Stationary):
+    """A subclass with a field of its own."""
+
+    damping: float = 0.5
+    tag: tuple[str, ...] = ("a", "b")
+
+
+@dataclasses.dataclass(frozen=True)
+class DistributionPrior(hp.GaussianRegression):
+    base: object = None  # a numpyro Distribution: not JSON
+
+
+def _user_spec():
+    return hp.RARHMM(2, 1, transitions=DampedStationary(damping=0.25),
+                     dynamics=hp.AutoRegressive(prior=SharedMeanPrior(noise_scale=None,
+                                                                      noise_dof=24.0)))
+
+
+def _params(K=2, D=1, F=2):
+    """Parameters of every site of a (K, D) spec with F dynamics features, the user prior's
+    ``dyn_shared_mean`` included (plain arrays: no prior draw to compile)."""
+    rng = np.random.default_rng(0)
+    return {"init_probs": np.full(K, 1 / K), "init_weights": rng.normal(size=(K, D, 1)),
+            "init_cov": np.tile(np.eye(D), (K, 1, 1)), "trans_probs": np.full((K, K), 1 / K),
+            "dyn_weights": rng.normal(size=(K, D, F)), "dyn_cov": np.tile(np.eye(D), (K, 1, 1)),
+            "dyn_shared_mean": rng.normal(size=(D, F))}
+
+
+def _fit(spec, params=None):
+    return hp.FitResult(spec=spec, params=_params() if params is None else params,
+                        history=np.array([-3.0, -2.0, -1.5]), converged=True, seconds=0.25)
+
+
+def _rewrite_meta(path, change):
+    """Rewrite the JSON metadata of a saved FitResult (what another process would have written)."""
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["meta"] = np.asarray(change(str(arrays["meta"])))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+# ---- 1. save / load of user classes
+def test_user_components_round_trip(tmp_path):
+    fit = _fit(_user_spec())
+    assert "dyn_shared_mean" in fit.params
+    fit.save(tmp_path / "fit.npz")
+    back = hp.FitResult.load(tmp_path / "fit.npz")
+    assert back.spec == fit.spec  # dataclass equality: same classes, same fields
+    assert type(back.spec.dynamics.prior) is SharedMeanPrior
+    assert type(back.spec.transitions) is DampedStationary
+    assert back.spec.transitions.tag == ("a", "b")
+    for k, v in fit.params.items():
+        np.testing.assert_array_equal(back.params[k], v)
+
+
+def test_library_classes_keep_the_name_only_format():
+    """Specs of the library's own classes are written as before (loadable by older versions)."""
+    spec = hp.RARHMM(2, 2, 1, controls=hp.LinearFeedback())
+    names = set()
+
+    def walk(obj):
+        if isinstance(obj, dict):
+            names.add(obj.get("__class__"))
+            [walk(v) for v in obj.values()]
+
+    walk(_to_json(spec))
+    names.discard(None)
+    assert names == {"RARHMM", "Recurrent", "AutoRegressive", "GaussianRegression",
+                     "InitialState", "LinearFeedback"}
+    assert ':"' not in json.dumps(_to_json(hp.ARHMM(2, 1)))
+    user = json.dumps(_to_json(_user_spec()))
+    assert '"test_boundary:SharedMeanPrior"' in user and '"test_boundary:DampedStationary"' in user
+
+
+def test_local_class_refused_at_save(tmp_path):
+    class LocalPrior(hp.GaussianRegression):
+        pass
+
+    fit = _fit(hp.ARHMM(2, 1, dynamics=hp.AutoRegressive(prior=LocalPrior())))
+    with pytest.raises(ValueError, match=r"LocalPrior.*importable module") as err:
+        fit.save(tmp_path / "fit.npz")
+    assert "spec.dynamics.prior" in str(err.value)
+    assert not (tmp_path / "fit.npz").exists()
+
+
+def test_main_class_warns_at_save_and_fails_to_load_elsewhere(tmp_path, monkeypatch):
+    main = sys.modules["__main__"]
+    cls = type("NotebookPrior", (hp.GaussianRegression,), {"__module__": "__main__"})
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    monkeypatch.setattr(main, "NotebookPrior", cls, raising=False)
+    fit = _fit(hp.ARHMM(2, 1, dynamics=hp.AutoRegressive(prior=cls(noise_dof=3.0))))
+    with pytest.warns(UserWarning, match=r"__main__:NotebookPrior.*importable module"):
+        fit.save(tmp_path / "fit.npz")
+    assert hp.FitResult.load(tmp_path / "fit.npz").spec == fit.spec  # where it is defined
+    monkeypatch.delattr(main, "NotebookPrior")  # another process: __main__ lacks it
+    with pytest.raises(ValueError, match=r"__main__:NotebookPrior.*define NotebookPrior"):
+        hp.FitResult.load(tmp_path / "fit.npz")
+
+
+def test_missing_module_and_non_dataclass_refused_at_load(tmp_path):
+    fit = _fit(_user_spec())
+    fit.save(tmp_path / "fit.npz")
+    _rewrite_meta(tmp_path / "fit.npz",
+                  lambda m: m.replace("test_boundary:SharedMeanPrior", "gone_module:Prior"))
+    with pytest.raises(ValueError, match=r"gone_module:Prior.*gone_module is importable"):
+        hp.FitResult.load(tmp_path / "fit.npz")
+    fit.save(tmp_path / "fit.npz")
+    _rewrite_meta(tmp_path / "fit.npz",
+                  lambda m: m.replace("test_boundary:SharedMeanPrior", "os.path:join"))
+    with pytest.raises(ValueError, match="os.path:join is not a dataclass"):
+        hp.FitResult.load(tmp_path / "fit.npz")
+
+
+def test_non_json_field_refused_at_save(tmp_path):
+    prior = DistributionPrior(base=dist.Normal(0.0, 1.0))
+    fit = _fit(hp.ARHMM(2, 1, dynamics=hp.AutoRegressive(prior=prior)))
+    with pytest.raises(ValueError, match=r"spec\.dynamics\.prior\.base: .*Normal cannot be saved"):
+        fit.save(tmp_path / "fit.npz")
+    assert not (tmp_path / "fit.npz").exists()
+
+
+def test_arviz_names_unknown_and_reshaped_sites():
+    fit = _fit(_user_spec())
+    post = fit.to_arviz()["posterior"]
+    assert post["dyn_shared_mean"].dims == ("chain", "draw", "dyn_shared_mean_dim_0",
+                                            "dyn_shared_mean_dim_1")
+    assert post["dyn_weights"].dims == ("chain", "draw", "state", "obs_dim", "dyn_feature")
+    # a user's site that reuses a known name with another shape: generic dims, no failure
+    params = dict(fit.params, dyn_var=jnp.ones(1), trans_probs=jnp.full((3, 3), 1 / 3))
+    post = _fit(fit.spec, params).to_arviz()["posterior"]
+    assert post["dyn_var"].dims == ("chain", "draw", "dyn_var_dim_0")
+    assert post["trans_probs"].dims == ("chain", "draw", "trans_probs_dim_0", "trans_probs_dim_1")
+    assert post["init_probs"].dims == ("chain", "draw", "state")
