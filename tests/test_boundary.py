@@ -162,3 +162,22 @@ def test_arviz_names_unknown_and_reshaped_sites():
     assert post["dyn_var"].dims == ("chain", "draw", "dyn_var_dim_0")
     assert post["trans_probs"].dims == ("chain", "draw", "trans_probs_dim_0", "trans_probs_dim_1")
     assert post["init_probs"].dims == ("chain", "draw", "state")
+
+
+# ---- 2. a short repr
+@pytest.mark.parametrize(("spec", "kind", "loop"), [
+    (hp.ARHMM(2, 1), "transitions=stationary,", "open loop"),
+    (hp.RARHMM(2, 1, 1, transitions=hp.components.Polynomial(3),
+               dynamics=hp.AutoRegressive(lags=2), controls=hp.LinearFeedback()),
+     "transitions=polynomial degree 3, lags=2,", "closed loop"),
+    (_user_spec(), "transitions=DampedStationary (stationary),", "open loop"),
+])
+def test_repr_is_a_short_summary(spec, kind, loop):
+    fit = _fit(spec)
+    text = repr(fit)
+    assert text.startswith(f"FitResult(RARHMM K=2, D=1, U={spec.act_dim}, ")
+    assert kind in text and loop in text
+    assert ("method='em', objective=-1.5, converged=True, iterations=2, "
+            f"num_params={fit.num_params}, seconds=0.25)") in text
+    assert len(text) < 250 and text.count("\n") == 1 and "array" not in text
+    assert repr(dataclasses.replace(fit, history=np.zeros(0))).count("objective=nan") == 1

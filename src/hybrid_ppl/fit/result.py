@@ -53,6 +53,20 @@ class FitResult:
             stats = Standardization(*(jnp.asarray(x, float) for x in self.input_stats))
         object.__setattr__(self, "input_stats", stats)
 
+    def __repr__(self) -> str:
+        """A short summary (the arrays are in ``params``)."""
+        spec = self.spec
+        loop = "open loop" if spec.controls is None else "closed loop"
+        history = np.asarray(self.history)
+        steps = max(len(history) - 1, 0)  # the history ends with the final objective
+        objective = float(history[-1]) if len(history) else float("nan")
+        return (f"FitResult({type(spec).__name__} K={spec.num_states}, D={spec.obs_dim}, "
+                f"U={spec.act_dim}, transitions={_transitions_kind(spec.transitions)}, "
+                f"lags={spec.dynamics.lags}, {loop};\n"
+                f"          method={self.method!r}, objective={objective:.6g}, "
+                f"converged={self.converged}, iterations={steps}, "
+                f"num_params={self.num_params}, seconds={self.seconds:.3g})")
+
     @property
     def objective(self) -> float:
         return float(self.history[-1])
@@ -445,3 +459,20 @@ def _load_class(ref: str, where: str):
     if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
         raise ValueError(f"{where}: {ref} is not a dataclass, so it is not a spec component")
     return cls
+
+
+def _transitions_kind(transitions) -> str:
+    """``neural (24,)``, ``polynomial degree 2``, ``linear``, ``stationary``, ``sticky``; a user's
+    subclass is named too."""
+    if isinstance(transitions, components.Recurrent):
+        kind = transitions.kind
+        if kind == "neural":
+            kind += f" {tuple(transitions.hidden)}"
+        elif kind == "polynomial":
+            kind += f" degree {transitions.degree}"
+    elif isinstance(transitions, components.Stationary):
+        kind = "sticky" if transitions.stickiness else "stationary"
+    else:
+        return type(transitions).__name__
+    own = type(transitions) in (components.Recurrent, components.Stationary)
+    return kind if own else f"{type(transitions).__name__} ({kind})"
