@@ -3,7 +3,9 @@ import of the library that leaves gymnasium alone."""
 
 import dataclasses
 import json
+import subprocess
 import sys
+import textwrap
 
 import jax.numpy as jnp
 import numpy as np
@@ -181,3 +183,42 @@ def test_repr_is_a_short_summary(spec, kind, loop):
             f"num_params={fit.num_params}, seconds=0.25)") in text
     assert len(text) < 250 and text.count("\n") == 1 and "array" not in text
     assert repr(dataclasses.replace(fit, history=np.zeros(0))).count("objective=nan") == 1
+
+
+# ---- 3. import hybrid_ppl leaves gymnasium alone
+def _fresh(code: str) -> str:
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+def test_import_does_not_import_gymnasium_and_register_does():
+    out = _fresh("""
+        import sys
+        import hybrid_ppl as hp
+        assert "gymnasium" not in sys.modules, "import hybrid_ppl imported gymnasium"
+        hp.envs.random_rollouts  # the data side of envs needs no gymnasium
+        hp.envs.get_system("hybrid_ppl/Pendulum-v0")
+        assert "gymnasium" not in sys.modules
+        import gymnasium
+        assert "hybrid_ppl/Pendulum-v0" not in gymnasium.registry  # no registration behind it
+        hp.enable_x64()
+        ids = hp.envs.register()
+        assert hp.envs.register() == ids  # idempotent
+        env = gymnasium.make("hybrid_ppl/Pendulum-v0", observation="trig")
+        assert env.spec.max_episode_steps == 250 and env.observation_space.shape == (3,)
+        assert hp.envs.JaxEnv is type(env.unwrapped)
+        print(ids)
+    """)
+    assert "hybrid_ppl/CartPole-v0" in out
+
+
+def test_gymnasium_module_prefix_registers_in_a_fresh_process():
+    _fresh("""
+        import gymnasium, jax
+        jax.config.update("jax_enable_x64", True)
+        env = gymnasium.make("hybrid_ppl.envs.gym_env:hybrid_ppl/BouncingBall-v0")
+        assert env.spec.max_episode_steps == 150
+        gymnasium.make("hybrid_ppl/CartPole-v0")  # all three are registered
+    """)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import hybrid_ppl  # noqa: F401  (registers the ids)
+import hybrid_ppl
 from hybrid_ppl.envs import (
     Dataset,
     JaxEnv,
@@ -24,6 +24,8 @@ from hybrid_ppl.envs import (
     simulate,
     splits,
 )
+
+hybrid_ppl.envs.register()  # the gymnasium ids (import hybrid_ppl leaves gymnasium alone)
 
 COMBOS = [
     ("hybrid_ppl/BouncingBall-v0", "joint"),

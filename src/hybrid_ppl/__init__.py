@@ -7,7 +7,7 @@ persistent compilation cache.
 """
 
 from hybrid_ppl.config import enable_compilation_cache, enable_x64, require_x64  # noqa: I001
-from hybrid_ppl import components, envs, inference  # noqa: E402,F401  (envs registers gym ids)
+from hybrid_ppl import components, envs, inference  # noqa: E402,F401
 from hybrid_ppl.components import (  # noqa: E402
     AutoRegressive,
     GaussianRegression,

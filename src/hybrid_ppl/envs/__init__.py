@@ -14,19 +14,25 @@ holds the physics as pure functions of a frozen ``Params`` pytree::
 ``random_rollouts``, ``rollout``, ``open_loop`` -> :class:`Dataset` (``.save`` / ``.load``),
 ``splits`` for the 24 training subsets.
 
-Gymnasium ids (registered on ``import hybrid_ppl``): ``hybrid_ppl/BouncingBall-v0``,
-``hybrid_ppl/Pendulum-v0``, ``hybrid_ppl/CartPole-v0``; keyword options ``observation=``
-(``"joint"``/``"trig"``), ``init=`` (``"global"``/``"local"``, the hanging-down reset
-``th ~ U[pi ± pi/18]`` with zero velocities), ``params=``; per episode
+Gymnasium ids ``hybrid_ppl/BouncingBall-v0``, ``hybrid_ppl/Pendulum-v0``,
+``hybrid_ppl/CartPole-v0``, registered by :func:`register` (or by importing :mod:`.gym_env`, e.g.
+``from hybrid_ppl.envs import JaxEnv``, or by gymnasium's module prefix
+``gymnasium.make("hybrid_ppl.envs.gym_env:hybrid_ppl/Pendulum-v0")``)::
+
+    import gymnasium, hybrid_ppl
+    hybrid_ppl.envs.register()
+    env = gymnasium.make("hybrid_ppl/Pendulum-v0", observation="trig")
+
+``import hybrid_ppl`` neither imports gymnasium nor touches its registry, and gymnasium >= 1.0
+has no plugin entry points, so the ids exist once one of these ran. Keyword options
+``observation=`` (``"joint"``/``"trig"``), ``init=`` (``"global"``/``"local"``, the
+hanging-down reset ``th ~ U[pi ± pi/18]`` with zero velocities), ``params=``; per episode
 ``env.reset(options={"init": "local"})`` or ``{"state": x0}``. Default ``max_episode_steps``
 is the protocol's rollout length (150 ball, 250 others); pass ``max_episode_steps=`` to change.
 """
 
-import gymnasium
-
 from hybrid_ppl.envs import ball, base, cartpole, collect, pendulum
 from hybrid_ppl.envs.collect import Dataset, open_loop, random_rollouts, rollout, simulate, splits
-from hybrid_ppl.envs.gym_env import JaxEnv
 
 SYSTEMS = {m.NAME: m for m in (ball, pendulum, cartpole)}
 
@@ -45,14 +51,31 @@ def get_system(env):
     raise ValueError(f"env must be a system name, gymnasium id or module, got {env!r}")
 
 
-for _system in SYSTEMS.values():
-    if _system.ENV_ID not in gymnasium.registry:
-        gymnasium.register(
-            id=_system.ENV_ID,
-            entry_point="hybrid_ppl.envs.gym_env:JaxEnv",
-            kwargs={"system": _system.NAME},
-            max_episode_steps=_system.NUM_STEPS,
-        )
+def register() -> list[str]:
+    """Register the gymnasium ids (idempotent: ids already registered are left as they are);
+    returns them. Imports gymnasium."""
+    import gymnasium
+
+    for system in SYSTEMS.values():
+        if system.ENV_ID not in gymnasium.registry:
+            gymnasium.register(
+                id=system.ENV_ID,
+                entry_point="hybrid_ppl.envs.gym_env:JaxEnv",
+                kwargs={"system": system.NAME},
+                max_episode_steps=system.NUM_STEPS,
+            )
+    return [system.ENV_ID for system in SYSTEMS.values()]
+
+
+def __getattr__(name):
+    """``JaxEnv`` on first use: it is a gymnasium class, and importing this package does not
+    import gymnasium."""
+    if name == "JaxEnv":
+        from hybrid_ppl.envs.gym_env import JaxEnv
+
+        return JaxEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "SYSTEMS",
@@ -66,6 +89,7 @@ __all__ = [
     "open_loop",
     "pendulum",
     "random_rollouts",
+    "register",
     "rollout",
     "simulate",
     "splits",

@@ -4,6 +4,9 @@ Keys follow the dataset schedule: ``reset(seed=s)`` starts episode 0 with key
 ``fold_in(key(s), 0)``, each later ``reset()`` (no seed) the next episode index. Episode ``i``
 after ``reset(seed=s)``, fed the same actions, reproduces rollout ``i`` of
 ``collect.open_loop(..., seed=s)`` / ``collect.rollout(..., seed=s)``.
+
+Importing this module registers the gymnasium ids (:func:`hybrid_ppl.envs.register`), so
+``gymnasium.make("hybrid_ppl.envs.gym_env:hybrid_ppl/Pendulum-v0")`` works in a fresh process.
 """
 
 from functools import partial
@@ -14,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hybrid_ppl.envs import base
+from hybrid_ppl.envs import base, register
 
 
 @partial(jax.jit, static_argnames=("system", "init"))
@@ -138,3 +141,6 @@ def check_action(action, act_dim: int) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite, got {a}")
     return a
+
+
+register()
