@@ -200,14 +200,14 @@ def test_warm_start_keeps_the_callers_spec_and_checks_structure():
         hp.ARHMM(3, 2, 1).fit(obs, act, num_iters=3, init=first, progress=False)
 
 
-# ---- priors EM cannot maximise in closed form
-def test_a_prior_the_conjugate_m_step_ignores_is_refused():
-    class Laplace(GaussianRegression):
-        def sample(self, prefix, num_states, out_dim, in_dim, noise_level=None):
-            return super().sample(prefix, num_states, out_dim, in_dim, noise_level)
+# ---- models EM cannot maximise in closed form (non-conjugate priors: tests/test_priors.py)
+def test_a_component_the_conjugate_m_step_ignores_is_refused():
+    class Heavy(hp.AutoRegressive):
+        def log_lik(self, params, X, obs):
+            return 0.5 * super().log_lik(params, X, obs)
 
-    spec = hp.ARHMM(2, 2, 1, dynamics=hp.AutoRegressive(prior=Laplace()))
-    with pytest.raises(ValueError, match="dynamics.prior: Laplace overrides sample"):
+    spec = hp.ARHMM(2, 2, 1, dynamics=Heavy())
+    with pytest.raises(ValueError, match="dynamics: Heavy overrides log_lik"):
         spec.fit(*_toy(), num_iters=2, progress=False)
     assert spec.fit(*_toy(), method="map", num_steps=2, progress=False).method == "map"
 

@@ -173,6 +173,24 @@ class RARHMM:
         return _log_marginal(*self.potentials(params, d), d.lengths)
 
     # ---- EM pieces -------------------------------------------------------------------------
+    @property
+    def m_steps(self) -> dict[str, str]:
+        """How EM maximises each block: ``"closed form"``, or ``"gradient (...)"`` for recurrent
+        transitions and for a regression block whose prior is not conjugate
+        (:attr:`~hybrid_ppl.components.GaussianRegression.conjugate`)."""
+        def regression(prior):
+            return "closed form" if prior.conjugate else \
+                f"gradient (L-BFGS: the {type(prior).__name__} prior is not conjugate)"
+
+        routes = {"initial": regression(self.initial.gaussian),
+                  "transitions": "gradient (Adam)" if getattr(self.transitions,
+                                                             "gradient_m_step", False)
+                  else "closed form",
+                  "dynamics": regression(self.dynamics.prior)}
+        if self.controls is not None:
+            routes["controls"] = regression(self.controls.prior)
+        return routes
+
     def init_params(self, key, noise_level=1.0) -> dict:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
@@ -191,11 +209,12 @@ class RARHMM:
         new = dict(params)
         L = self.dynamics.lags
         w_init = (smoothed * d.init_mask[..., None])[:, :L]
-        new.update(self.initial.m_step(smoothed[:, 0], w_init, d.obs[:, :L]))
+        new.update(self.initial.m_step(smoothed[:, 0], w_init, d.obs[:, :L], params))
         new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs,
-                                        d.noise_level))
+                                        d.noise_level, params))
         if self.controls is not None:
-            new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act))
+            new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act,
+                                            params))
         trans = {k: v for k, v in params.items() if k.startswith("trans")}
         K = self.num_states
         pair_valid = (jnp.arange(1, d.obs.shape[1])[None, :] < d.lengths[:, None])[..., None]

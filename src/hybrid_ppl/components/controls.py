@@ -71,8 +71,8 @@ class LinearFeedback:
     def log_lik(self, params: dict, G, act):
         return self.prior.log_lik(params, _PREFIX, G, act)
 
-    def m_step(self, weights, G, act) -> dict:
-        return self.prior.m_step(_PREFIX, weights, G, act)
+    def m_step(self, weights, G, act, params=None) -> dict:
+        return self.prior.m_step(_PREFIX, weights, G, act, params=params)
 
     def matrices(self, params: dict, obs_dim: int) -> dict:
         """Named blocks of ``u = K phi(x_t) + sum_m H_m x_{t-m} + k``: ``K (K, U, P)`` on the

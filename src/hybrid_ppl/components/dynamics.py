@@ -76,8 +76,8 @@ class AutoRegressive:
         """(..., K) log N(x_t | W_k X_t, Lambda_k)."""
         return self.prior.log_lik(params, _PREFIX, X, obs)
 
-    def m_step(self, weights, X, obs, noise_level=None) -> dict:
-        return self.prior.m_step(_PREFIX, weights, X, obs, noise_level)
+    def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
+        return self.prior.m_step(_PREFIX, weights, X, obs, noise_level, params)
 
     def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
         """Named blocks: ``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)``."""

@@ -51,9 +51,11 @@ class InitialState:
         """(..., K) log N(x | mu_k, Omega_k) for obs (..., D)."""
         return self.gaussian.log_lik(params, _PREFIX, jnp.ones(obs.shape[:-1] + (1,)), obs)
 
-    def m_step(self, first, weights, obs) -> dict:
+    def m_step(self, first, weights, obs, params=None) -> dict:
         """MAP from p(z_0 | data) ``first (N, K)`` and responsibilities ``weights (N, T, K)``
-        (zero outside the initial steps) over ``obs (N, T, D)``."""
+        (zero outside the initial steps) over ``obs (N, T, D)``; ``params``: the current
+        estimate (a non-conjugate ``gaussian`` prior climbs from it)."""
         counts = first.sum(0) + self.concentration - 1.0
-        gauss = self.gaussian.m_step(_PREFIX, weights, jnp.ones(obs.shape[:-1] + (1,)), obs)
+        gauss = self.gaussian.m_step(_PREFIX, weights, jnp.ones(obs.shape[:-1] + (1,)), obs,
+                                     params=params)
         return {"init_probs": counts / counts.sum(), **gauss}

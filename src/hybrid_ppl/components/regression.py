@@ -13,10 +13,17 @@ This block is shared by the initial-state Gaussian (X = [1]), the auto-regressiv
 Because the prior on W is scaled by Sigma, the joint MAP of (W, Sigma) given weighted
 sufficient statistics is closed form, and it is an exact maximiser of the EM objective
 (expected complete-data log likelihood plus log prior), so EM stays monotone.
+
+Any other prior is a subclass that overrides :meth:`GaussianRegression.sample_weights` (or
+``sample``) with NumPyro sites of its own, e.g. heavier tails or regimes shrunk towards a shared
+mean. The NumPyro model, MAP and NUTS use it as written; EM maximises such a block by L-BFGS
+steps instead of the closed form (:func:`gradient_m_step`, still monotone) and says so
+(``RARHMM.m_steps``).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -25,6 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
+import optax
+from numpyro import handlers
+from numpyro.distributions.transforms import biject_to
+from numpyro.infer import init_to_median
+from numpyro.infer.util import log_density
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -74,10 +86,10 @@ class GaussianRegression:
     # ---- NumPyro sites ------------------------------------------------------------------
     def sample(self, prefix: str, num_states: int, out_dim: int, in_dim: int,
                noise_level=None) -> dict:
-        """Sample sites ``{prefix}_cov`` (K, D, D) or ``{prefix}_var`` (K, D), ``{prefix}_weights``
-        (K, D, F). Returns the values keyed by site name."""
+        """Sample sites ``{prefix}_cov`` (K, D, D) or ``{prefix}_var`` (K, D), then
+        ``{prefix}_weights`` (K, D, F) by :meth:`sample_weights`. Returns the values keyed by site
+        name (the sites a subclass adds, e.g. hyperparameters, are in the trace only)."""
         K, D, F = num_states, out_dim, in_dim
-        col_tril = jnp.eye(F) / jnp.sqrt(self.weight_precision)
         if self.noise == "full":
             cov = numpyro.sample(
                 f"{prefix}_cov",
@@ -94,11 +106,25 @@ class GaussianRegression:
             )
             row_tril = jnp.sqrt(var)[..., None] * jnp.eye(D)
             noise = {f"{prefix}_var": var}
-        weights = numpyro.sample(
+        return {f"{prefix}_weights": self.sample_weights(prefix, (K, D, F), row_tril), **noise}
+
+    def sample_weights(self, prefix: str, shape: tuple[int, int, int], noise_tril):
+        """The weight site ``{prefix}_weights`` of ``shape (K, D, F)`` given the Cholesky
+        factors ``noise_tril (K, D, D)`` of the noise: the conjugate ``MN(0, Sigma_k, I /
+        weight_precision)``. Override it (or :meth:`sample`) to use any other NumPyro prior;
+        EM then maximises the block by gradient steps (:attr:`conjugate`)."""
+        col_tril = jnp.eye(shape[-1]) / jnp.sqrt(self.weight_precision)
+        return numpyro.sample(
             f"{prefix}_weights",
-            dist.MatrixNormal(jnp.zeros((K, D, F)), row_tril, col_tril).to_event(1),
+            dist.MatrixNormal(jnp.zeros(shape), noise_tril, col_tril).to_event(1),
         )
-        return {f"{prefix}_weights": weights, **noise}
+
+    @property
+    def conjugate(self) -> bool:
+        """Whether :meth:`m_step` is the closed form: False when a subclass overrides the prior
+        (:meth:`sample`, :meth:`sample_weights`) or the likelihood (:meth:`log_lik`) below the
+        class that defines ``m_step``."""
+        return not overrides_below(type(self), "m_step", ("sample", "sample_weights", "log_lik"))
 
     # ---- likelihood ---------------------------------------------------------------------
     def covariance(self, params: dict, prefix: str):
@@ -125,10 +151,24 @@ class GaussianRegression:
             quad = jnp.sum(resid**2 / var, -1)
         return -0.5 * (D * _LOG_2PI + logdet + quad)
 
-    # ---- closed-form M-step ---------------------------------------------------------------
-    def m_step(self, prefix: str, weights, X, y, noise_level=None) -> dict:
-        """Joint MAP of (W, Sigma) per state from responsibilities ``weights (..., K)`` over
-        data ``X (..., F)``, ``y (..., D)`` (weights are zero where a step does not apply)."""
+    # ---- M-step ---------------------------------------------------------------------------
+    gradient_steps = 50  # L-BFGS iterations of a non-conjugate block's M-step
+
+    def m_step(self, prefix: str, weights, X, y, noise_level=None, params=None) -> dict:
+        """MAP of the block's sites given responsibilities ``weights (..., K)`` over data
+        ``X (..., F)``, ``y (..., D)`` (weights are zero where a step does not apply): the closed
+        form when :attr:`conjugate`, otherwise :func:`gradient_m_step` from the current
+        ``params`` (a monotone generalised M-step)."""
+        closed = self._closed_form(prefix, weights, X, y, noise_level)
+        if self.conjugate:
+            return closed
+        if params is None:
+            raise ValueError(f"params: the non-conjugate prior {type(self).__name__} climbs from "
+                             "the current estimate")
+        return gradient_m_step(self, prefix, params, weights, X, y, noise_level, closed)
+
+    def _closed_form(self, prefix: str, weights, X, y, noise_level=None) -> dict:
+        """Joint MAP of (W, Sigma) per state under the conjugate prior."""
         F, D = X.shape[-1], y.shape[-1]
         psi = self.psi(noise_level)
         lead = "".join(chr(ord("a") + i) for i in range(X.ndim - 1))
@@ -150,14 +190,90 @@ class GaussianRegression:
 
     def init(self, prefix: str, num_states: int, out_dim: int, in_dim: int,
              noise_level=None) -> dict:
-        """Prior-mode parameters (used before data is seen)."""
+        """Prior-mode parameters of the conjugate prior (used before data is seen); a site only a
+        non-conjugate subclass has starts at its prior median."""
         K, D, F = num_states, out_dim, in_dim
         psi = self.psi(noise_level)
         W = jnp.zeros((K, D, F))
         if self.noise == "full":
             nu = D + self.noise_dof
             cov = jnp.broadcast_to(psi * jnp.eye(D) / (F + nu + D + 1), (K, D, D))
-            return {f"{prefix}_weights": W, f"{prefix}_cov": cov}
-        a = self.noise_dof / 2
-        var = jnp.full((K, D), psi / (F + 2 * a + 2))
-        return {f"{prefix}_weights": W, f"{prefix}_var": var}
+            base = {f"{prefix}_weights": W, f"{prefix}_cov": cov}
+        else:
+            a = self.noise_dof / 2
+            var = jnp.full((K, D), psi / (F + 2 * a + 2))
+            base = {f"{prefix}_weights": W, f"{prefix}_var": var}
+        if self.conjugate:
+            return base
+
+        def value(site):
+            return base[site["name"]] if site["name"] in base else init_to_median(site)
+
+        block = functools.partial(self.sample, prefix, K, D, F, noise_level)
+        return _sites(handlers.substitute(handlers.seed(block, 0), substitute_fn=value), {})
+
+
+def gradient_m_step(prior: GaussianRegression, prefix: str, params: dict, weights, X, y,
+                    noise_level, start: dict) -> dict:
+    """Generalised M-step of a regression block under any prior: ``prior.gradient_steps``
+    L-BFGS iterations (optax) on ``sum weights * log_lik + log prior`` over the block's sites
+    (those ``prior.sample`` creates), in NumPyro's unconstrained space (the MAP itself is of the
+    constrained density, as the closed form's). It starts from the better of the current
+    ``params`` and ``start`` (the conjugate closed form, a good guess), and keeps the result only
+    if it does not lower the objective, so EM stays monotone."""
+    K, D, F = weights.shape[-1], y.shape[-1], X.shape[-1]
+    block = functools.partial(prior.sample, prefix, K, D, F, noise_level)
+    trace = _sites(block, params, full=True)
+    to = {name: biject_to(site["fn"].support) for name, site in trace.items()}
+
+    def objective(sites):
+        data = jnp.sum(weights * prior.log_lik({**params, **sites}, prefix, X, y))
+        return data + log_density(block, (), {}, sites)[0]
+
+    def better(a, fa, b, fb):  # a where it is at least as good as b (and finite)
+        ok = jnp.isfinite(fa) & (fa >= fb)
+        return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b), jnp.where(ok, fa, fb)
+
+    current = {name: params[name] for name in trace}
+    guess = {**current, **{k: v for k, v in start.items() if k in current}}
+    x0, f0 = better(guess, objective(guess), current, objective(current))
+    constrain = lambda u: {name: to[name](v) for name, v in u.items()}  # noqa: E731
+    loss = lambda u: -objective(constrain(u))  # noqa: E731
+    opt = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    def step(carry, _):
+        u, state = carry
+        value, grad = value_and_grad(u, state=state)
+        updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss)
+        return (optax.apply_updates(u, updates), state), None
+
+    u0 = {name: to[name].inv(v) for name, v in x0.items()}
+    (u, _), _ = jax.lax.scan(step, (u0, opt.init(u0)), None, length=prior.gradient_steps)
+    new = constrain(u)
+    return better(new, objective(new), x0, f0)[0]
+
+
+def _sites(fn, values: dict, full: bool = False) -> dict:
+    """The sample sites of ``fn()`` with ``values`` substituted: ``{name: value}`` (or the whole
+    trace entries with ``full``)."""
+    trace = handlers.trace(handlers.substitute(fn, data=values)).get_trace()
+    return {name: site if full else site["value"] for name, site in trace.items()
+            if site["type"] == "sample"}
+
+
+def _defined_by(cls, name: str):
+    return next((c for c in cls.__mro__ if name in vars(c)), None)
+
+
+def overrides_below(cls, solver: str, methods) -> list[str]:
+    """The ``methods`` a subclass redefines below the class that defines ``solver`` (e.g. a prior
+    ``sample`` overridden while the closed-form ``m_step`` is inherited)."""
+    owner = _defined_by(cls, solver)
+    out = []
+    for method in methods:
+        defined = _defined_by(cls, method)
+        if owner is not None and defined is not None and defined is not owner \
+                and issubclass(defined, owner):
+            out.append(method)
+    return out

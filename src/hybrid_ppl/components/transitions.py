@@ -123,7 +123,8 @@ class Recurrent:
         kind: "linear", "polynomial" or "neural".
         degree: polynomial degree (kind="polynomial").
         hidden: hidden layer widths (kind="neural"); activation: a flax.linen activation name.
-        logit_scale, weight_scale: prior std of R and of the input weights (Normal priors).
+        logit_scale, weight_scale: prior std of R and of the input weights (Normal priors;
+            override :meth:`weight_prior` for another prior of the weights).
         num_steps, learning_rate, batch_size: Adam steps per M-step on mini-batches of
             ``batch_size`` transitions (``None``: full batch), drawn afresh every EM iteration
             from the non-padded transitions. The optimiser state carries over EM iterations;
@@ -177,6 +178,13 @@ class Recurrent:
         return [f"hidden_{i}" for i in range(len(self.hidden))] + ["out"]
 
     # ---- NumPyro sites ----------------------------------------------------------------------
+    def weight_prior(self):
+        """The prior of every weight of ``g`` (a NumPyro distribution with batch shape ()):
+        ``Normal(0, weight_scale)``. A subclass may return any other (e.g. ``Laplace``,
+        ``StudentT``); the network's goes through ``random_flax_module``, and the gradient
+        M-step climbs it as it climbs the default."""
+        return dist.Normal(0.0, self.weight_scale)
+
     def sample(self, num_states: int, in_dim: int) -> dict:
         K = num_states
         R = numpyro.sample(
@@ -184,16 +192,14 @@ class Recurrent:
         )
         out = {"trans_logits": R}
         if self.kind == "neural":
-            net = random_flax_module(
-                "trans_net", self._module(K), dist.Normal(0.0, self.weight_scale),
-                input_shape=(in_dim,),
-            )
+            net = random_flax_module("trans_net", self._module(K), self.weight_prior(),
+                                     input_shape=(in_dim,))
             tree = net.args[0]
             out.update({f"trans_net/{lay}.{p}": v for lay in tree for p, v in tree[lay].items()})
         else:
             P = self._num_features(in_dim)
             out["trans_weights"] = numpyro.sample(
-                "trans_weights", dist.Normal(0.0, self.weight_scale).expand([K, P]).to_event(2)
+                "trans_weights", self.weight_prior().expand([K, P]).to_event(2)
             )
         return out
 

@@ -9,6 +9,7 @@ not once per iteration, and the loop never re-traces.
 from __future__ import annotations
 
 import functools
+import logging
 import time
 import warnings
 from typing import NamedTuple
@@ -19,8 +20,11 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import inference
+from ..components.regression import overrides_below
 from ..config import require_x64
 from ..model import RARHMM, Design
+
+logger = logging.getLogger("hybrid_ppl")
 
 
 class EMState(NamedTuple):
@@ -87,36 +91,29 @@ def em_step(spec: RARHMM, d: Design, tol, state: EMState) -> tuple[EMState, jax.
     return jax.lax.cond(state.done, skip, run, state)
 
 
-def _defined_by(cls, name: str):
-    return next((c for c in cls.__mro__ if name in vars(c)), None)
-
-
 def check_m_steps(spec: RARHMM) -> None:
     """Refuse a spec whose closed-form M-step would not maximise its own model: a component
-    (or prior) subclass that overrides its prior (``sample``) or likelihood (``log_lik``) but
-    inherits the conjugate ``m_step``. (Recurrent transitions take gradient steps on whatever
-    ``sample`` defines, so they are exempt.)"""
+    subclass that overrides its prior (``sample``) or likelihood (``log_lik``) but inherits the
+    conjugate ``m_step``. (Recurrent transitions take gradient steps on whatever ``sample``
+    defines, and a regression block's non-conjugate prior is maximised by gradient steps, so both
+    are exempt.) Logs (INFO, logger ``hybrid_ppl``) ``spec.m_steps`` when a regression block
+    takes the gradient route."""
     parts = {"initial": spec.initial, "dynamics": spec.dynamics, "transitions": spec.transitions,
              "controls": spec.controls}
-    for name, part in list(parts.items()):
-        for attr in ("gaussian", "prior"):
-            if hasattr(part, attr):
-                parts[f"{name}.{attr}"] = getattr(part, attr)
     for name, part in parts.items():
         if part is None or getattr(part, "gradient_m_step", False):
             continue
-        cls = type(part)
-        solver = _defined_by(cls, "m_step")
-        for method in ("sample", "log_lik"):
-            owner = _defined_by(cls, method)
-            if owner is not None and solver is not None and owner is not solver \
-                    and issubclass(owner, solver):
-                raise ValueError(
-                    f"{name}: {cls.__name__} overrides {method}() but inherits the closed-form "
-                    f"m_step() of {solver.__name__}, which maximises only that class's "
-                    "conjugate model; EM would report an objective it does not maximise. "
-                    "Override m_step() too, or fit with method='map'."
-                )
+        for method in overrides_below(type(part), "m_step", ("sample", "log_lik")):
+            raise ValueError(
+                f"{name}: {type(part).__name__} overrides {method}() but inherits the closed-form "
+                "m_step(), which maximises only its parent's conjugate model; EM would report an "
+                "objective it does not maximise. Override m_step() too, give the block a "
+                "non-conjugate prior (a GaussianRegression subclass: gradient M-steps), or fit "
+                "with method='map'."
+            )
+    routes = spec.m_steps
+    if any(v.startswith("gradient") for k, v in routes.items() if k != "transitions"):
+        logger.info("EM M-steps: %s", "; ".join(f"{k}: {v}" for k, v in routes.items()))
 
 
 def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
