@@ -1,4 +1,5 @@
-"""One optax L-BFGS iteration as a ``lax.scan`` body (the MAP fitter and the GP baseline)."""
+"""One optax L-BFGS iteration as a ``lax.scan`` body (the MAP fitter, the non-conjugate
+regression M-step and the GP baseline)."""
 
 from __future__ import annotations
 

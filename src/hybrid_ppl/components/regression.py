@@ -32,11 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
-import optax
 from numpyro import handlers
 from numpyro.distributions.transforms import biject_to
 from numpyro.infer import init_to_median
 from numpyro.infer.util import log_density
+
+from ..optim import lbfgs_step
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -238,16 +239,7 @@ def gradient_m_step(prior: GaussianRegression, prefix: str, params: dict, weight
     guess = {**current, **{k: v for k, v in start.items() if k in current}}
     x0, f0 = better(guess, objective(guess), current, objective(current))
     constrain = lambda u: {name: to[name](v) for name, v in u.items()}  # noqa: E731
-    loss = lambda u: -objective(constrain(u))  # noqa: E731
-    opt = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(loss)
-
-    def step(carry, _):
-        u, state = carry
-        value, grad = value_and_grad(u, state=state)
-        updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss)
-        return (optax.apply_updates(u, updates), state), None
-
+    opt, step = lbfgs_step(lambda u: -objective(constrain(u)))
     u0 = {name: to[name].inv(v) for name, v in x0.items()}
     (u, _), _ = jax.lax.scan(step, (u0, opt.init(u0)), None, length=prior.gradient_steps)
     new = constrain(u)
