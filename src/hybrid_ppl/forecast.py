@@ -40,12 +40,12 @@ def check_clip(clip) -> float | None:
 
 def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
              clip: float | None):
-    """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D)."""
+    """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D); each
+    step is :meth:`RARHMM.step` (its noise covariance unused)."""
 
     def step(carry, u):
         hist, z, b = carry
-        log_T = spec.transitions.log_trans(params, input_stats(jnp.concatenate([hist[0], u])))
-        means = spec.dynamics.mean(params, spec.dynamics.features(hist, u))  # (K, D)
+        log_T, means, _ = spec.step(params, hist, u, input_stats)  # (K, K), (K, D)
         if mode == "mode":
             z = jnp.argmax(log_T[z])
             x = means[z]

@@ -12,8 +12,15 @@ lags and M control lags:
                                                             t >= M, closed loop only
 
 so the paper's ``x_{t+1} = A_{z_{t+1}} x_t + B_{z_{t+1}} u_t + c`` with ``p(z_{t+1} | z_t, x_t,
-u_t)`` is the same model indexed by the target step. The discrete chain is marginalised by the
-scan forward filter and added with ``numpyro.factor`` (one term per sequence).
+u_t)`` is the same model indexed by the target step.
+
+These equations are written once, as one step of the generative process (:meth:`RARHMM.step`
+for ``z_t`` and ``x_t``, :meth:`RARHMM.action` for a closed loop's ``u_t``), which the ancestral
+sampler (:meth:`~hybrid_ppl.fit.FitResult.sample`) and the forecast rollouts
+(:mod:`hybrid_ppl.forecast`) call. The likelihood evaluates the same densities on whole
+sequences at once (:meth:`RARHMM.design` and :meth:`RARHMM.potentials`). The discrete chain is
+marginalised by the scan forward filter and added with ``numpyro.factor`` (one term per
+sequence).
 """
 
 from __future__ import annotations
@@ -57,6 +64,19 @@ class Design(NamedTuple):
     ctrl_X: jax.Array
     input_stats: Standardization
     noise_level: jax.Array
+
+
+class Step(NamedTuple):
+    """The distributions of one step t of the generative process (:meth:`RARHMM.step`).
+
+    ``log_trans (..., K, K)``: row i is ``log p(z_t = . | z_{t-1} = i, x_{t-1}, u_{t-1})``; at
+    t = 0 every row is ``log p(z_0)``. ``mean (..., K, D)``, ``cov (K, D, D)``:
+    ``x_t | z_t = k ~ N(mean[k], cov[k])`` (the initial Gaussian for t < L, the dynamics after).
+    """
+
+    log_trans: jax.Array
+    mean: jax.Array
+    cov: jax.Array
 
 
 @dataclass(frozen=True)
@@ -163,6 +183,43 @@ class RARHMM:
         log_pi0, log_trans, log_lik = self.potentials(params, d)
         with numpyro.plate("sequences", N):
             numpyro.factor("trajectory", _log_marginal(log_pi0, log_trans, log_lik, lengths))
+
+    # ---- the generative process, one step ---------------------------------------------------
+    def step(self, params: dict, window, u_prev, input_stats: Standardization, t=None) -> Step:
+        """One step of the generative process: the distributions of ``z_t`` and ``x_t``.
+
+        Args:
+            params: the parameter sites.
+            window: ``(..., W, D)`` the history ``x_{t-1}, ..., x_{t-W}``, newest first, with
+                ``W >= L`` (the dynamics read the first L rows, a closed loop's
+                :meth:`action` the first M; rows before the sequence start are ignored).
+            u_prev: ``(..., U)`` the previous action ``u_{t-1}``.
+            input_stats: the transition inputs' standardisation.
+            t: the step index (an int or a traced scalar): ``z_0 ~ pi`` at t = 0 and the
+                initial Gaussian for t < L. ``None``: a step past the first L (a rollout),
+                compiling no selection.
+
+        Leading batch axes ``...`` are allowed (one window per sequence).
+        """
+        L = self.dynamics.lags
+        log_T = self.transitions.log_trans(params,
+                                           input_stats(jnp.concatenate([window[..., 0, :],
+                                                                        u_prev], -1)))
+        mean = self.dynamics.mean(params, self.dynamics.features(window[..., :L, :], u_prev))
+        cov = self.dynamics.covariance(params)
+        if t is not None:
+            log_T = jnp.where(t == 0, self.initial.log_pi0(params), log_T)  # every row: pi
+            mean = jnp.where(t < L, self.initial.mean(params), mean)
+            cov = jnp.where(t < L, self.initial.covariance(params), cov)
+        return Step(log_T, mean, cov)
+
+    def action(self, params: dict, x, window):
+        """Closed loop: the distribution of ``u_t`` given ``z_t = k``, the new state ``x_t
+        (..., D)`` and the window of :meth:`step` ``(..., W, D)`` (W >= M): ``(mean (..., K, U),
+        cov (K, U, U))``. It applies for t >= M; the first M actions are conditioned on."""
+        M = self.controls.lags
+        G = self.controls.features(x, window[..., :M, :])
+        return self.controls.mean(params, G), self.controls.covariance(params)
 
     def log_prior(self, params: dict, noise_level=None):
         """log p(theta): the parameter sites of :meth:`model` alone."""

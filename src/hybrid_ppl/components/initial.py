@@ -47,6 +47,14 @@ class InitialState:
         """(K,) log p(z_0)."""
         return jnp.log(params["init_probs"])
 
+    def mean(self, params: dict):
+        """(K, D) the mean ``mu_k`` of the first L states."""
+        return params["init_weights"][..., 0]
+
+    def covariance(self, params: dict):
+        """(K, D, D) their covariance ``Omega_k``."""
+        return self.gaussian.covariance(params, _PREFIX)
+
     def log_lik(self, params: dict, obs):
         """(..., K) log N(x | mu_k, Omega_k) for obs (..., D)."""
         return self.gaussian.log_lik(params, _PREFIX, jnp.ones(obs.shape[:-1] + (1,)), obs)

@@ -325,12 +325,11 @@ def _log_joint(spec, params, d):
 
 @partial(jax.jit, static_argnums=0)
 def _sample(spec: RARHMM, params, input_stats, keys, act):
-    """Ancestral sampling, vmapped over sequences; act (N, T, U)."""
+    """Ancestral sampling by :meth:`RARHMM.step` / :meth:`RARHMM.action`, vmapped over
+    sequences (one key per sequence); act (N, T, U)."""
     D, L = spec.obs_dim, spec.dynamics.lags
     M = spec.controls.lags if spec.controls is not None else 0
     W = max(L, M, 1)
-    init_cov = spec.initial.gaussian.covariance(params, "init")
-    dyn_cov = spec.dynamics.covariance(params)
 
     def one(key, act):
         T = act.shape[0]
@@ -339,21 +338,13 @@ def _sample(spec: RARHMM, params, input_stats, keys, act):
             hist, z_prev, u_prev = carry  # hist (W, D) newest first: x_{t-1}, ...
             t, u_given, k = inp
             k_z, k_x, k_u = jax.random.split(k, 3)
-            log_T = spec.transitions.log_trans(
-                params, input_stats(jnp.concatenate([hist[0], u_prev])))
-            log_p = jnp.where(t == 0, spec.initial.log_pi0(params), log_T[z_prev])
-            z = jax.random.categorical(k_z, log_p).astype(jnp.int32)
-            mean_dyn = spec.dynamics.mean(params, spec.dynamics.features(hist[:L], u_prev))[z]
-            mean_init = params["init_weights"][z, :, 0]
-            mean = jnp.where(t < L, mean_init, mean_dyn)
-            cov = jnp.where(t < L, init_cov[z], dyn_cov[z])
-            x = jax.random.multivariate_normal(k_x, mean, cov)
+            s = spec.step(params, hist, u_prev, input_stats, t)
+            z = jax.random.categorical(k_z, s.log_trans[z_prev]).astype(jnp.int32)
+            x = jax.random.multivariate_normal(k_x, s.mean[z], s.cov[z])
             u = u_given
             if spec.controls is not None:
-                G = spec.controls.features(x, hist[: spec.controls.lags])
-                mu = spec.controls.mean(params, G)[z]
-                u_draw = jax.random.multivariate_normal(
-                    k_u, mu, spec.controls.covariance(params)[z])
+                mean, cov = spec.action(params, x, hist)
+                u_draw = jax.random.multivariate_normal(k_u, mean[z], cov[z])
                 u = jnp.where(t >= M, u_draw, u_given)
             hist = jnp.concatenate([x[None], hist[:-1]])
             return (hist, z, u), (z, x, u)
