@@ -16,11 +16,15 @@ u_t)`` is the same model indexed by the target step.
 
 These equations are written once, as one step of the generative process (:meth:`RARHMM.step`
 for ``z_t`` and ``x_t``, :meth:`RARHMM.action` for a closed loop's ``u_t``), which the ancestral
-sampler (:meth:`~hybrid_ppl.fit.FitResult.sample`) and the forecast rollouts
-(:mod:`hybrid_ppl.forecast`) call. The likelihood evaluates the same densities on whole
-sequences at once (:meth:`RARHMM.design` and :meth:`RARHMM.potentials`). The discrete chain is
-marginalised by the scan forward filter and added with ``numpyro.factor`` (one term per
-sequence).
+sampler (:meth:`~hybrid_ppl.fit.FitResult.sample`), the forecast rollouts
+(:mod:`hybrid_ppl.forecast`) and the generative branch of :meth:`RARHMM.model` all call. The
+likelihood evaluates the same densities on whole sequences at once (:meth:`RARHMM.design` and
+:meth:`RARHMM.potentials`); ``tests/test_generative.py`` pins the two against each other.
+
+:meth:`RARHMM.model` with data: the discrete chain is marginalised by the scan forward filter
+and added with ``numpyro.factor("trajectory")`` (one term per sequence). Without data
+(``obs=None``) it samples ``z``, ``x`` (and ``u``) step by step, so
+``numpyro.infer.Predictive`` draws prior and posterior predictive sequences.
 """
 
 from __future__ import annotations
@@ -32,6 +36,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpyro
+import numpyro.distributions as dist
+from numpyro.contrib.control_flow import scan
+from numpyro.distributions import MaskedDistribution
 from numpyro.infer.util import log_density
 
 from . import inference
@@ -170,10 +177,38 @@ class RARHMM:
             )
         return self.initial.log_pi0(params), self.transitions.log_trans(params, d.trans_in), ll
 
-    def model(self, obs, act=None, lengths=None, input_stats=None):
-        """The NumPyro model. ``obs (N,T,D)``, ``act (N,T,U)`` padded, ``lengths (N,)``;
-        ``input_stats``: the transition inputs' :class:`~hybrid_ppl.data.Standardization`
-        (default: the data's own, as ``fit`` uses)."""
+    def model(self, obs=None, act=None, lengths=None, input_stats=None, *,
+              num_sequences=None, num_steps=None, noise_level=None):
+        """The NumPyro model.
+
+        With data -- ``obs (N,T,D)``, ``act (N,T,U)`` padded, ``lengths (N,)``: the parameter
+        sites and one ``numpyro.factor("trajectory")`` per sequence, the discrete chain
+        marginalised by the forward filter (what EM, MAP and NUTS use). ``input_stats``: the
+        transition inputs' :class:`~hybrid_ppl.data.Standardization` (default: the data's own,
+        as ``fit`` uses).
+
+        Without data (``obs=None``): the generative process. It samples, under
+        ``plate("sequences", num_sequences)`` and a scan over ``num_steps``, the sites ``z``
+        ``(T, N)``, ``x`` ``(T, N, D)`` and, closed loop, ``u`` ``(T, N, U)`` (time first: the
+        scan's axis), each step drawn from :meth:`step` / :meth:`action`, and returns them as
+        ``(z (N,T), x (N,T,D), u (N,T,U))``. ``act (N,T,U)``: the exogenous actions (required
+        for an open-loop model with inputs; closed loop, its first M steps are the conditioned
+        actions, default zeros). ``input_stats``: default none (identity); pass a fit's.
+        ``noise_level``: the scale of a relative dynamics noise prior
+        (:attr:`Design.noise_level`; required by the default prior, and needed to build the
+        prior even when ``Predictive`` substitutes the parameters -- any positive value then).
+        ``numpyro.infer.Predictive(spec.model, posterior_samples)(key, num_sequences=N,
+        num_steps=T, act=..., input_stats=fit.input_stats, noise_level=...)`` draws posterior
+        predictive sequences; without ``posterior_samples``, prior predictive ones.
+        """
+        if obs is None:
+            if lengths is not None:
+                raise ValueError("lengths: the generative model (obs=None) draws sequences of "
+                                 "num_steps steps")
+            return self._generate(act, input_stats, num_sequences, num_steps, noise_level)
+        if num_sequences is not None or num_steps is not None or noise_level is not None:
+            raise ValueError("num_sequences/num_steps/noise_level: only the generative model "
+                             "(obs=None) takes them; with data they come from the data")
         obs = jnp.asarray(obs)
         N, T = obs.shape[:2]
         act = jnp.zeros((N, T, 0)) if act is None else jnp.asarray(act)
@@ -220,6 +255,52 @@ class RARHMM:
         M = self.controls.lags
         G = self.controls.features(x, window[..., :M, :])
         return self.controls.mean(params, G), self.controls.covariance(params)
+
+    def _generate(self, act, input_stats, num_sequences, num_steps, noise_level):
+        """The generative branch of :meth:`model`: ``(z (N,T), x (N,T,D), u (N,T,U))``."""
+        K, D, U = self.num_states, self.obs_dim, self.act_dim
+        for name, v in (("num_sequences", num_sequences), ("num_steps", num_steps)):
+            if not is_int(v, 1):
+                raise ValueError(f"{name}: the generative model (obs=None) needs an integer "
+                                 f">= 1, got {v!r}")
+        N, T = int(num_sequences), int(num_steps)
+        closed = self.controls is not None
+        if act is None:
+            if U and not closed:
+                raise ValueError("act: an open-loop model with inputs needs the actions to "
+                                 "sample (N, T, U)")
+            act = jnp.zeros((N, T, U))
+        act = jnp.asarray(act, float)
+        if act.shape != (N, T, U):
+            raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
+        if noise_level is None and getattr(self.dynamics.prior, "noise_scale", 0) is None:
+            self.dynamics.prior.psi(None)  # says what is missing, before any site is drawn
+        stats = Standardization.identity(D + U) if input_stats is None else \
+            Standardization(*(jnp.asarray(x, float) for x in input_stats))
+        params = self.sample_params(noise_level)
+        L, M = self.dynamics.lags, self.controls.lags if closed else 0
+        seqs = jnp.arange(N)
+
+        def body(carry, inp):
+            window, z_prev, u_prev = carry
+            t, u_given = inp
+            s = self.step(params, window, u_prev, stats, t)
+            with numpyro.plate("sequences", N):
+                log_p = jnp.broadcast_to(s.log_trans, (N, K, K))[seqs, z_prev]
+                z = numpyro.sample("z", dist.Categorical(logits=log_p))
+                x = numpyro.sample("x", dist.MultivariateNormal(s.mean[seqs, z], s.cov[z]))
+                u = u_given
+                if closed:
+                    mean, cov = self.action(params, x, window)
+                    u_dist = dist.MultivariateNormal(mean[seqs, z], cov[z])
+                    u = numpyro.sample("u", u_dist if M == 0 else
+                                       _GivenBefore(u_dist, t >= M, u_given))
+            window = jnp.concatenate([x[:, None], window[:, :-1]], 1)
+            return (window, z.astype(jnp.int32), u), (z, x, u)
+
+        init = (jnp.zeros((N, max(L, M, 1), D)), jnp.zeros(N, jnp.int32), jnp.zeros((N, U)))
+        _, out = scan(body, init, (jnp.arange(T), jnp.swapaxes(act, 0, 1)))
+        return tuple(jnp.swapaxes(a, 0, 1) for a in out)
 
     def log_prior(self, params: dict, noise_level=None):
         """log p(theta): the parameter sites of :meth:`model` alone."""
@@ -301,6 +382,21 @@ def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM: 
     """Auto-regressive HMM: the rAR-HMM with stationary transitions."""
     kwargs.setdefault("transitions", Stationary())
     return RARHMM(num_states, obs_dim, act_dim, **kwargs)
+
+
+class _GivenBefore(MaskedDistribution):
+    """``base`` where ``drawn``, elsewhere the ``given`` value, conditioned on (log density 0):
+    a closed loop's first M actions, which the likelihood conditions on too."""
+
+    pytree_data_fields = ("given",)
+
+    def __init__(self, base, drawn, given):
+        self.given = given
+        super().__init__(base, drawn)
+
+    def sample(self, key, sample_shape=()):
+        draw = self.base_dist.sample(key, sample_shape)
+        return jnp.where(jnp.expand_dims(self._mask, -1), draw, self.given)
 
 
 def _log_marginal(log_pi0, log_trans, log_lik, lengths):
