@@ -277,6 +277,42 @@ def test_bad_spec_raises_value_error():
         hp.RARHMM(2, 2, 1).fit(*_toy(N=2, T=10), method="gibbs")
 
 
+@pytest.mark.parametrize("method, kwargs, match", [
+    ("map", {"num_iters": 3}, "num_iters: method='map' does not take it .*'em'.* num_steps"),
+    ("em", {"num_warmup": 3}, "num_warmup: method='em' .*'nuts'"),
+    ("nuts", {"tol": 1e-3}, "tol: method='nuts' .*'em'"),
+    ("nuts", {"nuts_kwargs": {"max_tree_depth": 3}}, "nuts_kwargs: max_tree_depth"),
+    ("nuts", {"nuts_kwargs": [("dense_mass", True)]}, "nuts_kwargs: expected a dict"),
+])
+def test_fit_options_belong_to_their_method(method, kwargs, match):
+    """RARHMM.fit spells out every method's options: one the chosen method does not take is a
+    ValueError naming it and its method, before anything runs; a misspelt one a TypeError."""
+    with pytest.raises(ValueError, match=match):
+        hp.RARHMM(2, 2, 1).fit(*_toy(N=2, T=10), method=method, **kwargs)
+    with pytest.raises(TypeError, match="max_iters"):
+        hp.RARHMM(2, 2, 1).fit(*_toy(N=2, T=10), max_iters=3)
+
+
+def test_fit_passes_the_given_options_to_the_method(monkeypatch):
+    """Options left at None are the fitter's own defaults; nuts_kwargs reach NUTS."""
+    import hybrid_ppl.fit as fit_module
+
+    calls = {}
+    for name in ("fit_em", "fit_map", "fit_nuts"):
+        monkeypatch.setattr(fit_module, name,
+                            lambda spec, obs, act, _n=name, **kw: calls.setdefault(_n, kw))
+    spec, (obs, act) = hp.RARHMM(2, 2, 1), _toy(N=2, T=10)
+    spec.fit(obs, act, num_iters=7, progress=False)
+    spec.fit(obs, act, method="map", num_steps=3, seed=2)
+    spec.fit(obs, act, method="nuts", num_samples=5, max_tree_depth=(10, 4),
+             nuts_kwargs={"dense_mass": True})
+    common = {"init": None, "lengths": None}
+    assert calls["fit_em"] == {**common, "seed": 0, "progress": False, "num_iters": 7}
+    assert calls["fit_map"] == {**common, "seed": 2, "progress": True, "num_steps": 3}
+    assert calls["fit_nuts"] == {**common, "seed": 0, "progress": True, "num_samples": 5,
+                                 "max_tree_depth": (10, 4), "dense_mass": True}
+
+
 def test_divergence_is_reported():
     obs, act = _toy(N=2, T=10)
     spec = hp.RARHMM(2, 2, 1, transitions=Linear())

@@ -363,19 +363,75 @@ class RARHMM:
         return new, opt_state
 
     # ---- user API --------------------------------------------------------------------------
-    def fit(self, obs, act=None, *, method: str = "em", **kwargs):
-        """Fit to sequences (see :func:`hybrid_ppl.fit.em.fit_em` / :func:`~.fit.map.fit_map`).
+    def fit(self, obs, act=None, *, method: str = "em", init=None, lengths=None,
+            seed: int = 0, progress: bool = True,
+            num_iters: int | None = None, restarts: int | None = None,
+            tol: float | None = None, chunk: int | None = None,
+            num_steps: int | None = None,
+            num_warmup: int | None = None, num_samples: int | None = None,
+            num_chains: int | None = None, relabel: bool | None = None,
+            max_tree_depth: int | tuple[int, int] | None = None,
+            target_accept_prob: float | None = None, nuts_kwargs: dict | None = None):
+        """Fit to sequences ``obs`` (and ``act``; see :func:`hybrid_ppl.data.as_batch`).
 
-        ``method``: "em" (default, closed-form M-steps + gradient steps for the transitions),
-        "map" (direct optimisation of the NumPyro log density) or "nuts" (full posterior of the
-        same model, returns an ArviZ DataTree; pass ``init=`` an EM fit).
+        ``method``:
+
+        * ``"em"`` (default; :func:`~hybrid_ppl.fit.fit_em`): closed-form M-steps and gradient
+          steps for the transitions, to a MAP estimate. Returns a :class:`FitResult`.
+        * ``"map"`` (:func:`~hybrid_ppl.fit.fit_map`): L-BFGS on the NumPyro log density.
+          Returns a :class:`FitResult`.
+        * ``"nuts"`` (:func:`~hybrid_ppl.fit.fit_nuts`): the posterior of the same model;
+          returns an ArviZ ``DataTree``. Pass ``init=`` an EM fit.
+
+        Every method takes ``init`` (a FitResult or params dict to start from; the spec stays
+        this one), ``lengths`` (true lengths of a padded batch), ``seed`` and ``progress``.
+        The others belong to one method each; ``None`` means that method's default, and a
+        value given to a method that does not take it is a ``ValueError``:
+
+        * em: ``num_iters`` (100) maximum iterations, ``restarts`` (1) k-means starts run in
+          parallel, ``tol`` (1e-7) relative change that stops it, ``chunk`` (10) iterations
+          per compiled call;
+        * map: ``num_steps`` (500) L-BFGS steps;
+        * nuts: ``num_warmup`` (500), ``num_samples`` (500), ``num_chains`` (1; or one per
+          ``init`` in a list), ``relabel`` (default: when ``init`` is given),
+          ``max_tree_depth`` (10, or ``(warm-up, sampling)``), ``target_accept_prob`` (0.8),
+          and ``nuts_kwargs``: any other ``numpyro.infer.NUTS`` argument.
         """
         from .fit import fit_em, fit_map, fit_nuts
 
         fitters = {"em": fit_em, "map": fit_map, "nuts": fit_nuts}
         if method not in fitters:
             raise ValueError(f"method: expected one of {sorted(fitters)}, got {method!r}")
-        return fitters[method](self, obs, act, **kwargs)
+        options = dict(num_iters=num_iters, restarts=restarts, tol=tol, chunk=chunk,
+                       num_steps=num_steps, num_warmup=num_warmup, num_samples=num_samples,
+                       num_chains=num_chains, relabel=relabel, max_tree_depth=max_tree_depth,
+                       target_accept_prob=target_accept_prob, nuts_kwargs=nuts_kwargs)
+        given = {k: v for k, v in options.items() if v is not None}
+        for name in given:
+            if name not in _FIT_OPTIONS[method]:
+                owner = next(m for m, names in _FIT_OPTIONS.items() if name in names)
+                raise ValueError(f"{name}: method={method!r} does not take it (a "
+                                 f"method={owner!r} option); {method!r} takes "
+                                 f"{', '.join(_FIT_OPTIONS[method])}")
+        extra = given.pop("nuts_kwargs", {})
+        if not isinstance(extra, dict):
+            raise ValueError(f"nuts_kwargs: expected a dict of numpyro.infer.NUTS arguments, "
+                             f"got {type(extra).__name__}")
+        if twice := sorted(set(extra) & (set(options) | {"init", "lengths", "seed",
+                                                          "progress", "method"})):
+            raise ValueError(f"nuts_kwargs: {twice[0]} is an argument of fit itself; pass it "
+                             "there")
+        return fitters[method](self, obs, act, init=init, lengths=lengths, seed=seed,
+                               progress=progress, **given, **extra)
+
+
+# the options of RARHMM.fit that belong to one method
+_FIT_OPTIONS = {
+    "em": ("num_iters", "restarts", "tol", "chunk"),
+    "map": ("num_steps",),
+    "nuts": ("num_warmup", "num_samples", "num_chains", "relabel", "max_tree_depth",
+             "target_accept_prob", "nuts_kwargs"),
+}
 
 
 def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM:  # noqa: N802
