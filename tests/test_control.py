@@ -20,12 +20,17 @@ SPEC = hp.RARHMM(3, 3, 1, transitions=hp.transitions.Neural((8,)),
                  controls=hp.LinearFeedback(lags=1))
 
 
-def pump_expert(key, s, t):
-    """Energy pumping far from the top, a PD law near it, plus the protocol's action noise."""
+def pump_law(s):
+    """Energy pumping far from the top, a PD law near it (unclipped)."""
     th, thd = base.wrap(s[0]), s[1]
     excess = pendulum.energy(P, s) - pendulum.energy(P, jnp.zeros(2))
-    u = jnp.where(jnp.abs(th) < 0.6, -(20.0 * th + 4.0 * thd),
-                  UMAX * jnp.sign(-excess * thd + 1e-9))
+    return jnp.where(jnp.abs(th) < 0.6, -(20.0 * th + 4.0 * thd),
+                     UMAX * jnp.sign(-excess * thd + 1e-9))
+
+
+def pump_expert(key, s, t):
+    """The pump law plus the protocol's action noise."""
+    u = pump_law(s)
     return jnp.clip(u + 0.05 * UMAX * jax.random.normal(key, ()), -UMAX, UMAX)[None]
 
 
@@ -196,3 +201,34 @@ def test_cli_distill_arguments():
     assert args.demos == "results/distill/demos"  # the committed demonstrations, whatever --out
     with pytest.raises(SystemExit):
         cli._parser().parse_args(["distill", "--system", "ball"])
+
+
+def test_dagger_relabels_the_learners_rollouts_and_refits(tmp_path, demos, fit):
+    """DAgger (``Protocol.dagger_rounds``): the learner's rollouts carry the labeller's actions
+    at the states they visited, are aggregated with the demonstrations and every seed is
+    refitted; without it the stored protocol has no DAgger fields (older results resume)."""
+
+    def label(states):  # the pump expert without its noise, at every visited state
+        law = jax.vmap(jax.vmap(lambda s: jnp.clip(pump_law(s), -UMAX, UMAX)[None]))
+        return np.asarray(law(jnp.asarray(states)))
+
+    one = dataclasses.replace(TINY, fit_seeds=(0,))
+    proto = dataclasses.replace(one, dagger_rounds=1, dagger_rollouts=2)
+    ctrl = hp.HybridController(fit, umax=UMAX)
+    obs, acts, info = distill.relabelled(ctrl, "pendulum", proto, label, 0, 120)
+    again = envs.rollout("pendulum", ctrl.policy, proto.dagger_seed, 2, 120, observation="trig",
+                         init="local", policy_args=ctrl.policy_args, policy_state=ctrl.init())
+    np.testing.assert_array_equal(obs, again.obs)  # the learner's own rollouts
+    np.testing.assert_array_equal(acts, label(again.state))  # relabelled by the expert
+    assert info["learner_successes"] in (0, 1, 2) and info["label_seconds"] >= 0
+    entry = distill.run_entry("pendulum", "sac", "ar1", proto, demos, label=label)
+    plain = distill.run_entry("pendulum", "sac", "ar1", one, demos)
+    assert [d["round"] for d in entry["dagger"]] == [0, 1] and "dagger" not in plain
+    assert entry["dagger"][0]["seed_successes"] == [r["successes"] for r in plain["runs"]]
+    assert entry["dagger"][1]["seed_successes"] == [r["successes"] for r in entry["runs"]]
+    assert [r["objective"] for r in entry["runs"]] != [r["objective"] for r in plain["runs"]]
+    assert "dagger_rounds" not in distill.stored_protocol(TINY)
+    assert distill.stored_protocol(proto)["dagger_rollouts"] == 2
+    with pytest.raises(ValueError, match="dagger_rollouts"):
+        distill.run(["pendulum"], ["sac"], dataclasses.replace(TINY, dagger_rollouts=0),
+                    tmp_path, progress=False)

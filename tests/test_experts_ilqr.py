@@ -136,3 +136,24 @@ def test_bad_protocol_raises():
         ilqr.demonstrations("pendulum", DemoProtocol(init="sideways"), progress=False)
     with pytest.raises(ValueError, match="num_steps"):
         ilqr.num_params("cartpole", 0)
+
+
+def test_label_along_a_trajectory_is_the_experts_law(tmp_path):
+    """Driven by the states of its own rollout, the expert's law (DAgger's labeller) gives the
+    actions it applied there before the noise; driven by other states it re-plans from them."""
+    path, gains_path = ilqr.save_demonstrations(
+        "pendulum", tmp_path, DemoProtocol(num_rollouts=1, num_steps=60, seed=3),
+        progress=False)
+    states = Dataset.load(path).state[0]
+    with np.load(gains_path) as f:
+        law = f["u_ref"][0] + np.einsum("tus,ts->tu", f["gains"][0], states - f["x_ref"][0])
+    umax = float(pendulum.Params().umax)
+    expert = ilqr.Expert(pendulum, ilqr.SETTINGS["pendulum"])
+    labels = expert.label(states)
+    assert labels.shape == (60, 1)
+    np.testing.assert_allclose(labels, np.clip(law, -umax, umax), atol=1e-9)
+    other = states + np.array([0.0, 0.3])  # a trajectory the expert did not produce
+    moved = expert.label(other)
+    assert np.all(np.abs(moved) <= umax) and not np.allclose(moved, labels)
+    with pytest.raises(ValueError, match="states"):
+        expert.label(states[:, :1])

@@ -47,6 +47,8 @@ def test_policy_shape_and_bounds(system):
     # deterministic: the key and t are ignored; the bare actor dict works too
     u2 = policy(jax.random.key(7), states[0], 3, params["actor"])
     np.testing.assert_array_equal(np.asarray(u2), np.asarray(u[0]))
+    # DAgger's labels: the same mean action at a batch of states (shipped params by default)
+    np.testing.assert_allclose(sac.label(system, states), np.asarray(u), rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("system", sac.SYSTEMS)

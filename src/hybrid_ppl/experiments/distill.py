@@ -69,6 +69,14 @@ class Protocol:
     eval_seed: int = 1
     choice: str = "mode"
     families: tuple[str, ...] = tuple(FAMILIES)
+    # DAgger (off by default): per round, ``dagger_rollouts`` rollouts of the current
+    # best-objective hybrid controller (seeds dagger_seed + round, the same reset and noise),
+    # labelled with the expert's actions at the visited states (``<expert>.label``), are added
+    # to the demonstrations and every seed is refitted on the aggregate. Measured on cart-pole
+    # with the iLQR expert it lowers success (results/distill/dagger.md)
+    dagger_rounds: int = 0
+    dagger_rollouts: int = 10
+    dagger_seed: int = 1000
 
 
 FULL = Protocol()
@@ -90,6 +98,19 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 # ---- demonstrations --------------------------------------------------------------------------
 def _expert(expert: str):
     return importlib.import_module(f"hybrid_ppl.experts.{expert}")
+
+
+_DAGGER = ("dagger_rounds", "dagger_rollouts", "dagger_seed")
+
+
+def stored_protocol(protocol: Protocol) -> dict:
+    """The protocol as stored (JSON types); without DAgger (``dagger_rounds == 0``) its DAgger
+    fields are left out, so results stored before the option existed still resume."""
+    proto = json.loads(json.dumps(dataclasses.asdict(protocol)))  # tuples as lists
+    if protocol.dagger_rounds == 0:
+        for k in _DAGGER:
+            del proto[k]
+    return proto
 
 
 def demonstrations(system: str, expert: str, directory) -> envs.Dataset:
@@ -178,32 +199,81 @@ def latency(ctrl: HybridController, x, repeats: int = 5, steps: int = 500) -> di
     return {"python_call_us": best * 1e6, "in_scan_us": in_scan * 1e6}
 
 
+def _fit_seeds(s: RARHMM, obs, act, system: str, protocol: Protocol, umax: float):
+    """Fit ``s`` with every seed of ``protocol.fit_seeds`` and evaluate each fit: ``(runs,
+    fits, best)`` with ``best`` the index of the best training objective."""
+    runs, fits = [], []
+    for seed in protocol.fit_seeds:
+        t0 = time.perf_counter()
+        fit = s.fit(obs, act, num_iters=protocol.em_iters, restarts=protocol.restarts,
+                    seed=seed, progress=False)
+        fit_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        _, ok = evaluate(HybridController(fit, choice=protocol.choice, umax=umax), system,
+                         protocol)
+        fits.append(fit)
+        runs.append({"seed": seed, "successes": int(ok.sum()), "success_flags": ok.tolist(),
+                     "objective": float(fit.objective), "converged": bool(fit.converged),
+                     "em_iterations": int(len(fit.history)), "fit_seconds": fit_s,
+                     "eval_seconds": time.perf_counter() - t1})
+    return runs, fits, int(np.argmax([r["objective"] for r in runs]))
+
+
+def relabelled(ctrl: HybridController, system: str, protocol: Protocol, label, round_: int,
+               num_steps: int):
+    """One DAgger round's data: ``protocol.dagger_rollouts`` closed-loop rollouts of ``ctrl``
+    of ``num_steps`` (the demonstrations' length, so they stack with them; seed
+    ``protocol.dagger_seed + round_``, the evaluation's reset and noise) with the expert's
+    actions at the visited states, ``label(states (N, T, S)) -> (N, T, U)``, as their actions.
+    Returns ``(obs (N, T, D), labels (N, T, U), info)``."""
+    t0 = time.perf_counter()
+    data = envs.rollout(system, ctrl.policy, protocol.dagger_seed + round_,
+                        protocol.dagger_rollouts, num_steps,
+                        observation=protocol.observation, init="local",
+                        policy_args=ctrl.policy_args, policy_state=ctrl.init())
+    t1 = time.perf_counter()
+    labels = np.asarray(label(np.asarray(data.state)), dtype=np.float64)
+    if labels.shape != data.act.shape or not np.all(np.isfinite(labels)):
+        raise ValueError(f"label: expected finite actions {data.act.shape}, got "
+                         f"{labels.shape}")
+    ok = np.asarray(base.upright(envs.get_system(system), data.state))
+    info = {"learner_successes": int(ok.sum()), "rollout_seconds": t1 - t0,
+            "label_seconds": time.perf_counter() - t1,
+            "label_gap_mean": float(np.mean(np.abs(labels - data.act)))}
+    return np.asarray(data.obs), labels, info
+
+
 def run_entry(system: str, expert: str, family: str, protocol: Protocol, demos,
-              fits_dir=None) -> dict:
+              fits_dir=None, label=None) -> dict:
     """Fit one controller family on the demonstrations with every seed of
     ``protocol.fit_seeds`` and evaluate each fit: the stored entry. Its headline is the fit with
     the best training objective (what restarts would pick); the spread over seeds is kept too.
     That fit is saved as ``<fits_dir>/<system>-<expert>-<family>.npz`` when ``fits_dir`` is
-    given."""
+    given.
+
+    With ``protocol.dagger_rounds > 0`` the headline fit of each round drives
+    :func:`relabelled` (``label``: the expert's labeller, default ``<expert>.label(system,
+    states)``), the data are aggregated and every seed refitted; the entry is the last round's,
+    with every round's per-seed successes under ``"dagger"``."""
     obs, act = observed(demos, system, protocol.observation, protocol.num_demos)
     s = spec(system, family, protocol)
     umax = float(envs.get_system(system).Params().umax)
-    runs, fits = [], []
+    if protocol.dagger_rounds and label is None:
+        module = _expert(expert)
+
+        def label(states):
+            return module.label(system, states)
+    rounds = []
     with compile_seconds() as c:
-        for seed in protocol.fit_seeds:
-            t0 = time.perf_counter()
-            fit = s.fit(obs, act, num_iters=protocol.em_iters, restarts=protocol.restarts,
-                        seed=seed, progress=False)
-            fit_s = time.perf_counter() - t0
-            t1 = time.perf_counter()
-            _, ok = evaluate(HybridController(fit, choice=protocol.choice, umax=umax), system,
-                             protocol)
-            fits.append(fit)
-            runs.append({"seed": seed, "successes": int(ok.sum()), "success_flags": ok.tolist(),
-                         "objective": float(fit.objective), "converged": bool(fit.converged),
-                         "em_iterations": int(len(fit.history)), "fit_seconds": fit_s,
-                         "eval_seconds": time.perf_counter() - t1})
-    best = int(np.argmax([r["objective"] for r in runs]))
+        runs, fits, best = _fit_seeds(s, obs, act, system, protocol, umax)
+        for r in range(protocol.dagger_rounds):
+            ctrl = HybridController(fits[best], choice=protocol.choice, umax=umax)
+            new_obs, new_act, info = relabelled(ctrl, system, protocol, label, r,
+                                                   obs.shape[1])
+            obs, act = np.concatenate([obs, new_obs]), np.concatenate([act, new_act])
+            rounds.append({"round": r, "seed_successes": [x["successes"] for x in runs],
+                           **info})
+            runs, fits, best = _fit_seeds(s, obs, act, system, protocol, umax)
     fit, head = fits[best], runs[best]
     if fits_dir is not None:
         Path(fits_dir).mkdir(parents=True, exist_ok=True)
@@ -223,6 +293,8 @@ def run_entry(system: str, expert: str, family: str, protocol: Protocol, demos,
         "expert_num_params": expert_params(system, expert, demos),
         "expert_demo_success": None if demo_ok is None else float(np.mean(demo_ok)),
         "compile_seconds": c[0], "runs": runs, "latency": latency(ctrl, obs[0, 0]),
+        **({"dagger": rounds + [{"round": len(rounds), "seed_successes": [
+            x["successes"] for x in runs]}]} if rounds else {}),
     }
 
 
@@ -238,8 +310,13 @@ def run(systems, experts, protocol: Protocol = FULL, out="results/distill",
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     demos_dir = out / "demos" if demos_dir is None else Path(demos_dir)
-    proto = dataclasses.asdict(protocol)
-    proto = json.loads(json.dumps(proto))  # tuples as lists, as stored
+    for k in _DAGGER:
+        v = getattr(protocol, k)
+        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if k == "dagger_rollouts"
+                                                                  else 0):
+            raise ValueError(f"protocol.{k}: expected an int >= "
+                             f"{1 if k == 'dagger_rollouts' else 0}, got {v!r}")
+    proto = stored_protocol(protocol)
     units = [(s, e, f) for s in systems for e in experts for f in protocol.families]
     bar = None
     if progress:

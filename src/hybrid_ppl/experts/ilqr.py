@@ -360,56 +360,95 @@ class Expert:
         e = _upright_error(self.system, x)
         return float(e @ self.p_lqr @ e)
 
+    def law(self, x0):
+        """The expert's receding-horizon law as a stateful callable, started from ``x0`` (its
+        first plan): ``law(t, x) -> (u_expert (U,), gain (U, S), u_ref (U,), x_ref (S,))``,
+        called once per step ``t = 0, 1, ...`` with the measured state ``x_t`` (re-plans, LQR
+        switches as in the module docstring); ``law.stats`` holds the solver stats. Driving it
+        with another controller's states gives the expert's action along that trajectory (the
+        labels of DAgger, :func:`label`)."""
+        return _Law(self, x0)
+
     def rollout(self, x0, steps_key, num_steps: int, env_step):
         """One closed-loop rollout: ``states (T, S)``, ``acts (T, U)`` applied, ``gains
         (T, U, S)``, ``u_ref (T, U)``, ``x_ref (T, S)`` and a stats dict."""
-        sy, st = self.system, self.settings
+        sy = self.system
         s, u = sy.STATE_DIM, sy.ACT_DIM
-        umax = float(self.params.umax)
         states, acts = np.zeros((num_steps, s)), np.zeros((num_steps, u))
         gains, u_ref, x_ref = np.zeros((num_steps, u, s)), np.zeros((num_steps, u)), \
             np.zeros((num_steps, s))
-        solve_s, solve_it = [], []
-        xs, us, g, it, sec = self.first_plan(x0)
-        solve_s.append(sec)
-        solve_it.append(it)
-        t_plan, lqr, t_lqr, exits = 0, False, None, 0
+        law = self.law(x0)
         x = np.asarray(x0, dtype=np.float64)
         for t in range(num_steps):
-            v = self.value(x)
-            if lqr and v > self.lqr_exit:
-                lqr, exits = False, exits + 1
-                h = st.horizon
-                x_up = x - _upright_error(sy, x)
-                xs_w, us_w = self.planner.closed_loop(  # warm start: the (saturated) LQR
-                    x, np.repeat(x_up[None], h, 0), np.zeros((h, u)),
-                    np.broadcast_to(-self.k_lqr, (h, u, s)))
-                xs, us, g, it, sec = self.planner.plan(x, xs_w, us_w, st.maxiter_first, True)
-                solve_s.append(sec)
-                solve_it.append(it)
-                t_plan = t
-            elif not lqr and v < self.lqr_enter:
-                lqr = True
-                t_lqr = t if t_lqr is None else t_lqr
-            elif not lqr and t - t_plan >= st.replan:
-                xs_w, us_w = self.shifted(x, xs, us, g, t - t_plan)
-                xs, us, g, it, sec = self.planner.plan(x, xs_w, us_w, st.maxiter_replan, True)
-                solve_s.append(sec)
-                solve_it.append(it)
-                t_plan = t
-            if lqr:
-                gains[t] = -self.k_lqr
-                x_ref[t] = x - _upright_error(sy, x)
-            else:
-                i = t - t_plan
-                gains[t], x_ref[t], u_ref[t] = g[i], xs[i], us[i]
-            u_exp = np.clip(u_ref[t] + gains[t] @ (x - x_ref[t]), -umax, umax)
+            u_exp, gains[t], u_ref[t], x_ref[t] = law(t, x)
             a, x_next = env_step(steps_key, np.int32(t), x, u_exp)
             states[t], acts[t] = x, np.asarray(a)
             x = np.asarray(x_next)
-        stats = {"solve_seconds": solve_s, "solve_iterations": solve_it, "t_lqr": t_lqr,
-                 "lqr_exits": exits}
-        return states, acts, gains, u_ref, x_ref, stats
+        return states, acts, gains, u_ref, x_ref, law.stats
+
+    def label(self, states) -> np.ndarray:
+        """The expert's actions ``(T, U)`` (before any action noise) along a recorded state
+        trajectory ``states (T, S)`` that another controller produced: its law (:meth:`law`)
+        driven by those states, so it plans from the first state, re-plans every ``replan``
+        steps from the visited states (warm-started from its previous plan) and switches to the
+        upright LQR where its value is low, exactly as when it acts itself."""
+        states = np.asarray(states, dtype=np.float64)
+        if states.ndim != 2 or states.shape[1] != self.system.STATE_DIM:
+            raise ValueError(f"states: expected (T, {self.system.STATE_DIM}), got "
+                             f"{states.shape}")
+        law = self.law(states[0])
+        return np.stack([law(t, x)[0] for t, x in enumerate(states)])
+
+
+class _Law:
+    """State of :meth:`Expert.law`: the current plan, its start step and the LQR flag."""
+
+    def __init__(self, expert: Expert, x0):
+        self.expert = expert
+        xs, us, g, it, sec = expert.first_plan(np.asarray(x0, dtype=np.float64))
+        self.plan_ = (xs, us, g)
+        self.stats = {"solve_seconds": [sec], "solve_iterations": [it], "t_lqr": None,
+                      "lqr_exits": 0}
+        self.t_plan, self.lqr = 0, False
+
+    def _replan(self, x, t, xs_w, us_w, maxiter):
+        xs, us, g, it, sec = self.expert.planner.plan(x, xs_w, us_w, maxiter, True)
+        self.plan_ = (xs, us, g)
+        self.stats["solve_seconds"].append(sec)
+        self.stats["solve_iterations"].append(it)
+        self.t_plan = t
+
+    def __call__(self, t: int, x):
+        ex = self.expert
+        sy, st = ex.system, ex.settings
+        s, u = sy.STATE_DIM, sy.ACT_DIM
+        x = np.asarray(x, dtype=np.float64)
+        v = ex.value(x)
+        if self.lqr and v > ex.lqr_exit:
+            self.lqr = False
+            self.stats["lqr_exits"] += 1
+            h = st.horizon
+            x_up = x - _upright_error(sy, x)
+            xs_w, us_w = ex.planner.closed_loop(  # warm start: the (saturated) LQR
+                x, np.repeat(x_up[None], h, 0), np.zeros((h, u)),
+                np.broadcast_to(-ex.k_lqr, (h, u, s)))
+            self._replan(x, t, xs_w, us_w, st.maxiter_first)
+        elif not self.lqr and v < ex.lqr_enter:
+            self.lqr = True
+            if self.stats["t_lqr"] is None:
+                self.stats["t_lqr"] = t
+        elif not self.lqr and t - self.t_plan >= st.replan:
+            xs_w, us_w = ex.shifted(x, *self.plan_, t - self.t_plan)
+            self._replan(x, t, xs_w, us_w, st.maxiter_replan)
+        if self.lqr:
+            gain, x_ref, u_ref = -ex.k_lqr, x - _upright_error(sy, x), np.zeros(u)
+        else:
+            xs, us, g = self.plan_
+            i = t - self.t_plan
+            gain, x_ref, u_ref = g[i], xs[i], us[i]
+        umax = float(ex.params.umax)
+        u_exp = np.clip(u_ref + gain @ (x - x_ref), -umax, umax)
+        return u_exp, gain, u_ref, x_ref
 
 
 def _check_protocol(protocol) -> DemoProtocol:
@@ -521,6 +560,20 @@ def demonstrations(system: str, protocol: DemoProtocol = DEMOS, *, progress: boo
     """
     data, arrays = _run(system, protocol, settings, progress)
     return data, arrays["gains"]
+
+
+def label(system: str, states, settings: Settings | None = None) -> np.ndarray:
+    """The expert's actions ``(N, T, U)`` (before the protocol's action noise) along recorded
+    state trajectories ``states (N, T, S)`` of another controller (:meth:`Expert.label` per
+    rollout): what DAgger relabels them with. Costs about what the expert's own rollouts do."""
+    base.ensure_x64()
+    sy = _system(system)
+    settings = SETTINGS[sy.NAME] if settings is None else settings
+    states = np.asarray(states, dtype=np.float64)
+    if states.ndim != 3:
+        raise ValueError(f"states: expected (N, T, {sy.STATE_DIM}), got {states.shape}")
+    expert = Expert(sy, settings)
+    return np.stack([expert.label(x) for x in states])
 
 
 def num_params(system: str, num_steps: int = DEMOS.num_steps) -> int:

@@ -129,6 +129,13 @@ def policy_fn(system: str):
     return policy
 
 
+def label(system: str, states, params=None) -> np.ndarray:
+    """The deterministic (mean) action ``(..., U)`` of the actor at raw states ``(..., S)``
+    (DAgger's labels); ``params`` defaults to the shipped ones."""
+    params = load(system) if params is None else params
+    return np.asarray(_forward(system, params, jnp.asarray(states, dtype=jnp.float64)))
+
+
 def num_params(system: str, params=None) -> int:
     """Number of actor parameters (both heads of the squashed Gaussian, as rejax builds it);
     ``params`` defaults to the shipped ones."""
