@@ -23,10 +23,12 @@ def three_regimes():
     A known scalar AR-HMM with K=3 regimes around -3, 0 and 3 (noise sd 0.2, sticky switching),
     8 sequences x 100 steps (4 train, 4 test), EM fits for K = 1..4 (4 restarts each), and two
     NUTS chains for K = 3 started from the EM fit and from its copy relabelled by ``PERM``
-    (``fit_nuts`` relabels them to the first by default). The sampling trees are capped at
-    depth 2 (warm-up 10), which keeps it a valid sampler and trips the max-depth warning; the
-    warnings are returned. Returns ``dict(truth, train, test, fits {K: FitResult}, perm, tree,
-    warnings)``."""
+    (``fit_nuts`` relabels them to the first by default), 100 warm-up + 200 draws each. The
+    sampling trees are capped at depth 2 (warm-up 10), which keeps it a valid sampler and trips
+    the max-depth warning; the warnings are returned. tests/test_selection.py compares its LOO
+    with K = 2 and K = 4 runs of the same settings (200 draws a chain: with 40, one NUTS seed in
+    five ranked K = 4 first). Returns ``dict(truth, train, test, fits {K: FitResult}, perm,
+    tree, warnings, nuts)``, ``nuts`` the settings."""
     import dataclasses
     import warnings
 
@@ -46,10 +48,10 @@ def three_regimes():
     fits = {K: hybrid_ppl.ARHMM(K, 1).fit(train, num_iters=50, restarts=4, progress=False)
             for K in (1, 2, 3, 4)}
     perm = np.array([1, 2, 0])  # a 3-cycle: not its own inverse, so conventions are tested
+    nuts = dict(num_warmup=100, num_samples=200, max_tree_depth=(10, 2))
     moved = dataclasses.replace(fits[3], params=permute_params(fits[3].params, perm))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        tree = fit_nuts(fits[3].spec, train, init=[fits[3], moved], num_warmup=40,
-                        num_samples=40, max_tree_depth=(10, 2), progress=False)
+        tree = fit_nuts(fits[3].spec, train, init=[fits[3], moved], progress=False, **nuts)
     return dict(truth=truth, train=train, test=test, fits=fits, perm=perm, tree=tree,
-                warnings=[str(w.message) for w in caught])
+                warnings=[str(w.message) for w in caught], nuts=nuts)

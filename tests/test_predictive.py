@@ -114,10 +114,11 @@ def test_bands_from_the_true_parameters_are_calibrated(three_regimes):
 
 
 def test_posterior_and_plug_in_bands(three_regimes):
-    """The NUTS posterior (2 chains x 40 draws, relabelled) and the EM point estimate of the
-    K=3 fit, on the held-out sequences."""
+    """The NUTS posterior (80 evenly spaced draws of its 2 relabelled chains) and the EM point
+    estimate of the K=3 fit, on the held-out sequences."""
     fit, tree, test = three_regimes["fits"][3], three_regimes["tree"], three_regimes["test"]
-    post = forecast_draws(fit, test, horizon=5, draws=tree, num_samples_per_draw=5, seed=1)
+    post = forecast_draws(fit, test, horizon=5, draws=tree, num_draws=80,
+                          num_samples_per_draw=5, seed=1)
     plug = forecast_draws(fit, test, horizon=5, num_samples_per_draw=400, seed=1)
     assert post.shape == (400, 4, 100, 5, 1) and plug.shape == post.shape
     cov_post = coverage(forecast_bands(post), test)
