@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,9 +42,15 @@ from numpyro.distributions import MaskedDistribution
 from numpyro.infer.util import log_density
 
 from . import inference
-from .components import AutoRegressive, InitialState, LinearFeedback, Neural, Stationary
+from .components import AutoRegressive, InitialState, Neural, Stationary
+from .components.base import (
+    ControlsComponent,
+    DynamicsComponent,
+    InitialStateComponent,
+    TransitionsComponent,
+    TransitionStats,
+)
 from .components.dynamics import noise_level
-from .components.transitions import TransitionStats
 from .data import Batch, Standardization, as_batch, is_int, standardization
 
 
@@ -77,8 +83,10 @@ class Step(NamedTuple):
     """The distributions of one step t of the generative process (:meth:`RARHMM.step`).
 
     ``log_trans (..., K, K)``: row i is ``log p(z_t = . | z_{t-1} = i, x_{t-1}, u_{t-1})``; at
-    t = 0 every row is ``log p(z_0)``. ``mean (..., K, D)``, ``cov (K, D, D)``:
-    ``x_t | z_t = k ~ N(mean[k], cov[k])`` (the initial Gaussian for t < L, the dynamics after).
+    t = 0 every row is ``log p(z_0)``. ``mean (..., K, D)``, ``cov (K, D, D)``: the location and
+    scale of ``x_t | z_t = k`` -- the initial Gaussian ``N(mean[k], cov[k])`` for t < L, the
+    dynamics' noise law after (``N(mean[k], cov[k])`` for Gaussian dynamics);
+    :meth:`RARHMM.emission` gives the distribution.
     """
 
     log_trans: jax.Array
@@ -99,15 +107,18 @@ class RARHMM:
         dynamics: :class:`~hybrid_ppl.components.AutoRegressive`.
         initial: :class:`~hybrid_ppl.components.InitialState`.
         controls: ``None`` (open loop) or :class:`~hybrid_ppl.components.LinearFeedback`.
+
+    Any component that follows the contract of its role
+    (:mod:`hybrid_ppl.components.base`) plugs in; nothing here knows the library's classes.
     """
 
     num_states: int
     obs_dim: int
     act_dim: int = 0
-    transitions: Any = field(default_factory=Neural)
-    dynamics: AutoRegressive = field(default_factory=AutoRegressive)
-    initial: InitialState = field(default_factory=InitialState)
-    controls: LinearFeedback | None = None
+    transitions: TransitionsComponent = field(default_factory=Neural)
+    dynamics: DynamicsComponent = field(default_factory=AutoRegressive)
+    initial: InitialStateComponent = field(default_factory=InitialState)
+    controls: ControlsComponent | None = None
 
     def __post_init__(self):
         for name, low in (("num_states", 1), ("obs_dim", 1), ("act_dim", 0)):
@@ -248,6 +259,16 @@ class RARHMM:
             cov = jnp.where(t < L, self.initial.covariance(params), cov)
         return Step(log_T, mean, cov)
 
+    def emission(self, params: dict, mean, cov, t=None):
+        """The distribution of ``x_t`` in its regime (a NumPyro distribution, event ``(D,)``):
+        ``mean (..., D)`` and ``cov (..., D, D)`` are that regime's rows of a :class:`Step`.
+        The dynamics' own noise law (``dynamics.distribution``); with the step index ``t``,
+        the initial Gaussian where ``t < L``."""
+        law = self.dynamics.distribution(params, mean, cov)
+        if t is None:
+            return law
+        return _Select(t < self.dynamics.lags, dist.MultivariateNormal(mean, cov), law)
+
     def action(self, params: dict, x, window):
         """Closed loop: the distribution of ``u_t`` given ``z_t = k``, the new state ``x_t
         (..., D)`` and the window of :meth:`step` ``(..., W, D)`` (W >= M): ``(mean (..., K, U),
@@ -273,8 +294,9 @@ class RARHMM:
         act = jnp.asarray(act, float)
         if act.shape != (N, T, U):
             raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
-        if noise_level is None and getattr(self.dynamics.prior, "noise_scale", 0) is None:
-            self.dynamics.prior.psi(None)  # says what is missing, before any site is drawn
+        prior = getattr(self.dynamics, "prior", None)
+        if noise_level is None and getattr(prior, "noise_scale", 0) is None:
+            prior.psi(None)  # says what is missing, before any site is drawn
         stats = Standardization.identity(D + U) if input_stats is None else \
             Standardization(*(jnp.asarray(x, float) for x in input_stats))
         params = self.sample_params(noise_level)
@@ -288,7 +310,7 @@ class RARHMM:
             with numpyro.plate("sequences", N):
                 log_p = jnp.broadcast_to(s.log_trans, (N, K, K))[seqs, z_prev]
                 z = numpyro.sample("z", dist.Categorical(logits=log_p))
-                x = numpyro.sample("x", dist.MultivariateNormal(s.mean[seqs, z], s.cov[z]))
+                x = numpyro.sample("x", self.emission(params, s.mean[seqs, z], s.cov[z], t))
                 u = u_given
                 if closed:
                     mean, cov = self.action(params, x, window)
@@ -313,21 +335,28 @@ class RARHMM:
     # ---- EM pieces -------------------------------------------------------------------------
     @property
     def m_steps(self) -> dict[str, str]:
-        """How EM maximises each block: ``"closed form"``, or ``"gradient (...)"`` for recurrent
-        transitions and for a regression block whose prior is not conjugate
+        """How EM maximises each block, as each component says (its ``m_step_route``):
+        ``"closed form"``, or ``"gradient (...)"`` for recurrent transitions and for a
+        regression block whose prior is not conjugate
         (:attr:`~hybrid_ppl.components.GaussianRegression.conjugate`)."""
-        def regression(prior):
-            return "closed form" if prior.conjugate else \
-                f"gradient (L-BFGS: the {type(prior).__name__} prior is not conjugate)"
+        parts = {"initial": self.initial, "transitions": self.transitions,
+                 "dynamics": self.dynamics, "controls": self.controls}
 
-        routes = {"initial": regression(self.initial.gaussian),
-                  "transitions": "gradient (Adam)" if getattr(self.transitions,
-                                                             "gradient_m_step", False)
-                  else "closed form",
-                  "dynamics": regression(self.dynamics.prior)}
-        if self.controls is not None:
-            routes["controls"] = regression(self.controls.prior)
-        return routes
+        def route(part):  # a component written before the contract said it: by its flag
+            default = "gradient" if getattr(part, "gradient_m_step", False) else "closed form"
+            return getattr(part, "m_step_route", default)
+
+        return {name: route(part) for name, part in parts.items() if part is not None}
+
+    @property
+    def pairwise(self) -> str:
+        """The pairwise marginals the transitions' M-step needs (their ``pairwise``):
+        ``"summed"`` over time (the E-step's ``sum_pairwise=True``) or ``"per_step"``."""
+        kind = getattr(self.transitions, "pairwise", "summed")
+        if kind not in ("summed", "per_step"):
+            raise ValueError(f"transitions: pairwise must be 'summed' or 'per_step', got "
+                             f"{kind!r}")
+        return kind
 
     def init_params(self, key, noise_level=1.0) -> dict:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
@@ -342,7 +371,9 @@ class RARHMM:
         """Maximise E_q[log p(x, u, z | theta)] + log p(theta) block by block.
 
         ``smoothed (N,T,K)`` and ``pairwise (N,T-1,K,K)`` (or its sum over t, ``(N,K,K)``) are
-        zero at padded steps.
+        zero at padded steps. Transitions that declare ``pairwise = "per_step"`` get the
+        per-step array in their :class:`~hybrid_ppl.components.base.TransitionStats` (so it
+        must be given per step for them).
         """
         new = dict(params)
         L = self.dynamics.lags
@@ -356,8 +387,15 @@ class RARHMM:
         trans = {k: v for k, v in params.items() if k.startswith("trans")}
         K = self.num_states
         pair_valid = (jnp.arange(1, d.obs.shape[1])[None, :] < d.lengths[:, None])[..., None]
+        per_step = None
+        if self.pairwise == "per_step":
+            if pairwise.ndim != 4:
+                raise ValueError(f"pairwise: {type(self.transitions).__name__} declares "
+                                 f"pairwise='per_step', so its M-step needs the (N, T-1, K, K) "
+                                 f"marginals, got shape {pairwise.shape}")
+            per_step = pairwise
         stats = TransitionStats(total=pairwise.reshape(-1, K, K).sum(0), into=smoothed[:, 1:],
-                                out_of=smoothed[:, :-1] * pair_valid)
+                                out_of=smoothed[:, :-1] * pair_valid, pairwise=per_step)
         trans, opt_state = self.transitions.m_step(trans, opt_state, stats, d.trans_in)
         new.update(trans)
         return new, opt_state
@@ -438,6 +476,38 @@ def ARHMM(num_states: int, obs_dim: int, act_dim: int = 0, **kwargs) -> RARHMM: 
     """Auto-regressive HMM: the rAR-HMM with stationary transitions."""
     kwargs.setdefault("transitions", Stationary())
     return RARHMM(num_states, obs_dim, act_dim, **kwargs)
+
+
+class _Select(dist.Distribution):
+    """``first`` where ``cond``, else ``second`` (two laws of one event shape): both are drawn
+    from the same key, so where both are Gaussian the draw is that of one Gaussian. ``cond``'s
+    axes are the leading batch axes (a scalar, or the time axis a scan stacks it along)."""
+
+    arg_constraints = {}
+    pytree_data_fields = ("cond", "first", "second")
+
+    def __init__(self, cond, first, second):
+        self.cond, self.first, self.second = cond, first, second
+        batch = jax.lax.broadcast_shapes(first.batch_shape, second.batch_shape)
+        super().__init__(batch, first.event_shape)
+
+    @property
+    def support(self):
+        return self.first.support
+
+    def _cond(self, ndim):
+        """``cond`` with ``ndim`` trailing axes added (it indexes the leading batch axes)."""
+        c = jnp.asarray(self.cond)
+        return jnp.reshape(c, c.shape + (1,) * ndim)
+
+    def sample(self, key, sample_shape=()):
+        a, b = self.first.sample(key, sample_shape), self.second.sample(key, sample_shape)
+        c = self._cond(len(self.batch_shape) - jnp.ndim(self.cond) + len(self.event_shape))
+        return jnp.where(c, a, b)
+
+    def log_prob(self, value):
+        a, b = self.first.log_prob(value), self.second.log_prob(value)
+        return jnp.where(self._cond(jnp.ndim(b) - jnp.ndim(self.cond)), a, b)
 
 
 class _GivenBefore(MaskedDistribution):

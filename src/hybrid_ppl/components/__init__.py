@@ -1,5 +1,15 @@
-"""Model components: each owns its NumPyro sites, its per-state log likelihood and its M-step."""
+"""Model components: each owns its NumPyro sites, its per-state log likelihood and its M-step.
 
+The contract each role follows is written down in :mod:`hybrid_ppl.components.base`.
+"""
+
+from .base import (
+    ControlsComponent,
+    DynamicsComponent,
+    InitialStateComponent,
+    TransitionsComponent,
+    TransitionStats,
+)
 from .controls import LinearFeedback
 from .dynamics import AutoRegressive
 from .initial import InitialState
@@ -7,6 +17,7 @@ from .regression import GaussianRegression
 from .transitions import Linear, Neural, Polynomial, Recurrent, Stationary, Sticky
 
 __all__ = [
-    "AutoRegressive", "GaussianRegression", "InitialState", "Linear", "LinearFeedback", "Neural",
-    "Polynomial", "Recurrent", "Stationary", "Sticky",
+    "AutoRegressive", "ControlsComponent", "DynamicsComponent", "GaussianRegression",
+    "InitialState", "InitialStateComponent", "Linear", "LinearFeedback", "Neural", "Polynomial",
+    "Recurrent", "Stationary", "Sticky", "TransitionStats", "TransitionsComponent",
 ]

@@ -12,10 +12,14 @@ from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 
+from .base import register_site_dims
 from .features import monomials
-from .regression import GaussianRegression
+from .regression import GaussianRegression, m_step_route
 
 _PREFIX = "ctrl"
+register_site_dims({"ctrl_weights": ("state", "act_dim", "ctrl_feature"),
+                    "ctrl_cov": ("state", "act_dim", "act_dim_bis"),
+                    "ctrl_var": ("state", "act_dim")})
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,10 @@ class LinearFeedback:
 
     def m_step(self, weights, G, act, params=None) -> dict:
         return self.prior.m_step(_PREFIX, weights, G, act, params=params)
+
+    @property
+    def m_step_route(self) -> str:
+        return m_step_route(self.prior)
 
     def matrices(self, params: dict, obs_dim: int) -> dict:
         """Named blocks of ``u = K phi(x_t) + sum_m H_m x_{t-m} + k``: ``K (K, U, P)`` on the

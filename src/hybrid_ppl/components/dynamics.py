@@ -15,10 +15,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
+import numpyro.distributions as dist
 
-from .regression import GaussianRegression
+from .base import register_site_dims
+from .regression import GaussianRegression, m_step_route
 
 _PREFIX = "dyn"
+register_site_dims({"dyn_weights": ("state", "obs_dim", "dyn_feature"),
+                    "dyn_cov": ("state", "obs_dim", "obs_dim_bis"),
+                    "dyn_var": ("state", "obs_dim")})
 
 
 @dataclass(frozen=True)
@@ -72,12 +77,22 @@ class AutoRegressive:
     def covariance(self, params: dict):
         return self.prior.covariance(params, _PREFIX)
 
+    def distribution(self, params: dict, mean, cov):
+        """The law of x_t in one regime: ``N(mean, cov)``; ``mean (..., D)``, ``cov (..., D,
+        D)``."""
+        return dist.MultivariateNormal(mean, cov)
+
     def log_lik(self, params: dict, X, obs):
         """(..., K) log N(x_t | W_k X_t, Lambda_k)."""
         return self.prior.log_lik(params, _PREFIX, X, obs)
 
     def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
         return self.prior.m_step(_PREFIX, weights, X, obs, noise_level, params)
+
+    @property
+    def m_step_route(self) -> str:
+        """``"closed form"``, or L-BFGS steps under a non-conjugate prior."""
+        return m_step_route(self.prior)
 
     def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
         """Named blocks: ``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)``."""

@@ -14,9 +14,14 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from .regression import GaussianRegression
+from .base import register_site_dims
+from .regression import GaussianRegression, m_step_route
 
 _PREFIX = "init"
+register_site_dims({"init_probs": ("state",),
+                    "init_weights": ("state", "obs_dim", "init_feature"),
+                    "init_cov": ("state", "obs_dim", "obs_dim_bis"),
+                    "init_var": ("state", "obs_dim")})
 
 
 @dataclass(frozen=True)
@@ -67,3 +72,8 @@ class InitialState:
         gauss = self.gaussian.m_step(_PREFIX, weights, jnp.ones(obs.shape[:-1] + (1,)), obs,
                                      params=params)
         return {"init_probs": counts / counts.sum(), **gauss}
+
+    @property
+    def m_step_route(self) -> str:
+        """The Gaussian's route (the probabilities are always closed form)."""
+        return m_step_route(self.gaussian)

@@ -246,6 +246,12 @@ def gradient_m_step(prior: GaussianRegression, prefix: str, params: dict, weight
     return better(new, objective(new), x0, f0)[0]
 
 
+def m_step_route(prior: GaussianRegression) -> str:
+    """How EM maximises a regression block under ``prior`` (``RARHMM.m_steps``)."""
+    return "closed form" if prior.conjugate else \
+        f"gradient (L-BFGS: the {type(prior).__name__} prior is not conjugate)"
+
+
 def _sites(fn, values: dict, full: bool = False) -> dict:
     """The sample sites of ``fn()`` with ``values`` substituted: ``{name: value}`` (or the whole
     trace entries with ``full``)."""

@@ -6,7 +6,9 @@
   units). The input-dependent term depends on the destination state only, as in the paper's code
   (its parameter counts match this form); its MAP is found by gradient steps (optax).
 
-Every transitions object exposes ``sample`` (NumPyro sites), ``init``, ``log_trans`` and ``m_step``.
+Every transitions object follows :class:`~hybrid_ppl.components.base.TransitionsComponent`:
+``sample`` (NumPyro sites), ``init``, ``log_trans``, ``init_opt``, ``m_step``, ``m_step_route``
+and ``pairwise`` (which E-step statistics the M-step needs; both classes here: ``"summed"``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,17 @@ from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
 
 from ..data import is_int
+from .base import TransitionStats, register_site_dims
 from .features import monomials, num_monomials
+
+register_site_dims({
+    "trans_probs": ("state", "state_to"),
+    "trans_logits": ("state", "state_to"),
+    "trans_weights": ("state_to", "trans_feature"),
+    # the neural link's output layer: one unit per destination regime
+    "trans_net/out.kernel": ("trans_net__out_kernel_dim_0", "state_to"),
+    "trans_net/out.bias": ("state_to",),
+})
 
 
 class RecurrentOptState(NamedTuple):
@@ -39,16 +51,6 @@ class RecurrentOptState(NamedTuple):
     accepted: jax.Array
 
 
-class TransitionStats(NamedTuple):
-    """Sufficient statistics of the transition M-step, from the pairwise marginals xi:
-    ``total (K, K)`` = sum_t xi_t, ``into (N, T-1, K)`` = sum_i xi_t[i, :] (= p(z_{t+1})),
-    ``out_of (N, T-1, K)`` = sum_j xi_t[:, j] (= p(z_t) where a transition follows)."""
-
-    total: jax.Array
-    into: jax.Array
-    out_of: jax.Array
-
-
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Stationary:
@@ -58,6 +60,8 @@ class Stationary:
     stickiness: float = 0.0
 
     stationary = True
+    pairwise = "summed"  # the M-step needs only the summed counts
+    m_step_route = "closed form"
 
     def __post_init__(self):
         if not (self.concentration >= 1.0 and self.stickiness >= 0.0):
@@ -145,6 +149,8 @@ class Recurrent:
 
     stationary = False
     gradient_m_step = True  # the M-step climbs whatever prior sample() defines
+    pairwise = "summed"  # into/out_of/total suffice: the input term depends on j only
+    m_step_route = "gradient (Adam)"
 
     def __post_init__(self):
         if self.kind not in ("linear", "polynomial", "neural"):
@@ -246,7 +252,7 @@ class Recurrent:
     def expected_log_trans(self, params: dict, stats: TransitionStats, inputs):
         """``sum_t sum_ij pairwise[t,i,j] log_trans[t,i,j]`` from :class:`TransitionStats`,
         without forming the (T, K, K) array of log transition matrices."""
-        total, into, out_of = stats
+        total, into, out_of = stats.total, stats.into, stats.out_of
         R = params["trans_logits"]
         g = self._g(params, inputs)  # (..., K)
         g_max = jnp.max(g, -1, keepdims=True)

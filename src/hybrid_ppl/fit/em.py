@@ -51,10 +51,12 @@ def _trans(params: dict) -> dict:
 
 
 def e_step(spec: RARHMM, params: dict, d: Design):
-    """Posterior over the discrete chain and the EM objective log p(data | theta) + log p(theta)."""
+    """Posterior over the discrete chain and the EM objective log p(data | theta) + log p(theta).
+    The pairwise marginals come summed over time or per step, as the spec's transitions
+    declare (``spec.pairwise``)."""
     log_pi0, log_trans, log_lik = spec.potentials(params, d)
     post = inference.smoother_batch_kernel(
-        log_pi0, log_trans, log_lik, d.lengths, sum_pairwise=True
+        log_pi0, log_trans, log_lik, d.lengths, sum_pairwise=spec.pairwise == "summed"
     )
     return post, jnp.sum(post.log_marginal) + spec.log_prior(params, d.noise_level)
 

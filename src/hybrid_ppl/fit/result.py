@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import components, inference
 from .. import forecast as _forecast
+from ..components.base import REGIME_DIMS, site_dims
 from ..config import require_x64
 from ..data import Standardization, is_int
 from ..model import RARHMM, compiled_design
@@ -275,34 +276,14 @@ def _dims(site: str, shape) -> list[str]:
     """Named dims of a site's value (no chain/draw axes); sites this table does not know (e.g.
     a user's prior's extra sites), or whose number of dims differs from its entry, get generic
     ``{site}_dim_{i}`` names."""
-    table = {
-        "init_probs": ["state"],
-        "init_weights": ["state", "obs_dim", "init_feature"],
-        "init_cov": ["state", "obs_dim", "obs_dim_bis"],
-        "init_var": ["state", "obs_dim"],
-        "dyn_weights": ["state", "obs_dim", "dyn_feature"],
-        "dyn_cov": ["state", "obs_dim", "obs_dim_bis"],
-        "dyn_var": ["state", "obs_dim"],
-        "ctrl_weights": ["state", "act_dim", "ctrl_feature"],
-        "ctrl_cov": ["state", "act_dim", "act_dim_bis"],
-        "ctrl_var": ["state", "act_dim"],
-        "trans_probs": ["state", "state_to"],
-        "trans_logits": ["state", "state_to"],
-        "trans_weights": ["state_to", "trans_feature"],
-        # the neural link's output layer: one unit per destination regime
-        "trans_net/out.kernel": [f"{_var_name('trans_net/out.kernel')}_dim_0", "state_to"],
-        "trans_net/out.bias": ["state_to"],
-    }
-    if site in table and len(table[site]) == len(shape):
-        return table[site]
+    named = site_dims(site)  # declared by the component that owns the site
+    if named is not None and len(named) == len(shape):
+        return list(named)
     return _generic_dims(site, shape)
 
 
 def _generic_dims(site: str, shape) -> list[str]:
     return [f"{_var_name(site)}_dim_{i}" for i in range(len(shape))]
-
-
-REGIME_DIMS = ("state", "state_to")
 
 
 def regime_axes(site: str, ndim: int) -> tuple[int, ...]:
@@ -340,7 +321,7 @@ def _sample(spec: RARHMM, params, input_stats, keys, act):
             k_z, k_x, k_u = jax.random.split(k, 3)
             s = spec.step(params, hist, u_prev, input_stats, t)
             z = jax.random.categorical(k_z, s.log_trans[z_prev]).astype(jnp.int32)
-            x = jax.random.multivariate_normal(k_x, s.mean[z], s.cov[z])
+            x = spec.emission(params, s.mean[z], s.cov[z], t).sample(k_x)
             u = u_given
             if spec.controls is not None:
                 mean, cov = spec.action(params, x, hist)
