@@ -6,6 +6,8 @@ import dataclasses
 import warnings
 
 import jax
+import jax.flatten_util
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from numpyro.infer.util import log_density
@@ -13,7 +15,7 @@ from numpyro.infer.util import log_density
 import hybrid_ppl as hp
 from hybrid_ppl.components import GaussianRegression, Linear, LinearFeedback, Neural, Sticky
 from hybrid_ppl.fit import fit_nuts
-from hybrid_ppl.fit.mcmc import sampler_warnings
+from hybrid_ppl.fit.mcmc import laplace_inverse_mass, sampler_warnings
 from hybrid_ppl.fit.relabel import permute_params, relabel_draws, relabel_posterior
 from hybrid_ppl.fit.result import regime_axes
 
@@ -152,6 +154,50 @@ def test_bad_input_raises_value_error(three_regimes):
         fit_nuts(fit.spec, train, init=[fit, fit], num_chains=3, progress=False)
     with pytest.raises(ValueError, match="tree"):
         relabel_posterior({"posterior": None}, fit)
+    with pytest.raises(ValueError, match="metric"):
+        fit_nuts(fit.spec, train, metric="laplace", progress=False)  # no point estimate
+    with pytest.raises(ValueError, match="metric"):
+        fit_nuts(fit.spec, train, init=fit, metric="laplace", dense_mass=True, progress=False)
+    with pytest.raises(ValueError, match="metric"):
+        fit_nuts(fit.spec, train, init=fit, metric="fisher", progress=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         relabel_posterior(tree, fit)  # relabels quietly
+
+
+def test_laplace_metric_is_the_inverse_hessian_in_numpyros_flattening():
+    """On a quadratic potential over a dict of sites the Laplace metric is the inverse of its
+    matrix, in the order ``ravel_pytree`` (and so NumPyro's NUTS) flattens the dict; a negative
+    or zero curvature is floored so the metric stays positive definite."""
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(5, 5))
+    A = B @ B.T + 0.5 * np.eye(5)
+    m = {"b_site": np.array([0.3, -1.0]), "a_site": np.array([[2.0], [1.0], [0.5]])}
+    flat_m, _ = jax.flatten_util.ravel_pytree(m)
+    assert np.allclose(flat_m, [2.0, 1.0, 0.5, 0.3, -1.0])  # sorted keys: a_site first
+
+    def quadratic(u):
+        r = jax.flatten_util.ravel_pytree(u)[0] - flat_m
+        return 0.5 * r @ A @ r
+
+    off = jax.tree.map(lambda v: v + 0.7, m)  # the Hessian of a quadratic is the same anywhere
+    np.testing.assert_allclose(laplace_inverse_mass(quadratic, off), np.linalg.inv(A),
+                               rtol=1e-9, atol=1e-12)
+    saddle = lambda u: quadratic(u) - 2.0 * jnp.sum(u["a_site"]) ** 2  # noqa: E731
+    M = np.asarray(laplace_inverse_mass(saddle, m))
+    lam = np.linalg.eigvalsh(M)
+    assert np.all(lam > 0) and lam.max() / lam.min() > 1e6  # floored, not flipped
+
+
+def test_fit_nuts_with_the_laplace_metric(three_regimes):
+    """``metric="laplace"`` samples with the dense metric fixed (recorded in ``attrs``): no
+    divergence, and the draws stay at the EM fit's well-separated regimes."""
+    fit, train = three_regimes["fits"][3], three_regimes["train"]
+    tree = fit_nuts(fit.spec, train, init=fit, metric="laplace", num_warmup=30, num_samples=30,
+                    progress=False)
+    assert tree.attrs["metric"] == "laplace" and three_regimes["tree"].attrs["metric"] == "adapt"
+    assert np.all(np.isfinite(tree["sample_stats"]["energy"].values))
+    assert not tree["sample_stats"]["diverging"].values.any()
+    W = tree["posterior"]["dyn_weights"].values[..., 0, 1]  # offsets: around -3, 0, 3
+    np.testing.assert_allclose(np.median(W, axis=(0, 1)), fit.params["dyn_weights"][:, 0, 1],
+                               atol=0.2)

@@ -7,6 +7,13 @@ the dynamics weights and every regime axis of every site is permuted to match
 (:mod:`hybrid_ppl.fit.relabel`), so chains started from differently labelled EM restarts, or a
 chain that swaps labels, give comparable draws. The sampler's trouble signs (divergences, trees
 cut at the maximum depth) are raised as :class:`SamplerWarning`.
+
+The metric (inverse mass matrix) is NumPyro's windowed adaptation by default. ``metric="laplace"``
+fixes it instead at the inverse Hessian of the potential energy at the initial estimate (a dense
+Laplace approximation in NumPyro's unconstrained space), adapting only the step size. For
+well-identified dynamics with small process noise the posterior scales span many orders of
+magnitude (posterior sd ~1e-3 for the weights of a low-noise system, ~1-10 for prior-dominated
+sites), more than the windowed estimate, regularised towards 1e-3 per variance, resolves.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 from numpyro.infer import MCMC, NUTS, init_to_median
 from numpyro.infer.util import (
     constrain_fn,
@@ -40,7 +48,8 @@ class SamplerWarning(RuntimeWarning):
 
 def fit_nuts(spec: RARHMM, obs, act=None, *, init=None, num_warmup: int = 500,
              num_samples: int = 500, num_chains: int = 1, seed: int = 0, lengths=None,
-             relabel: bool | None = None, progress: bool = True, **nuts_kwargs):
+             relabel: bool | None = None, metric: str = "adapt", progress: bool = True,
+             **nuts_kwargs):
     """Run NUTS on ``spec.model`` and return the ArviZ ``DataTree``: ``posterior`` (named dims as
     :meth:`FitResult.to_arviz`), ``sample_stats`` and the per-sequence log likelihood
     ``log_likelihood/trajectory (chain, draw, sequence)`` (for ``az.loo`` over sequences).
@@ -57,6 +66,9 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init=None, num_warmup: int = 500,
         relabel: relabel the draws to the labelling of ``init`` (the first, for a list) with
             :func:`~hybrid_ppl.fit.relabel.relabel_draws`; default True when ``init`` is given.
             Recorded in ``attrs["relabelled"]`` (1/0) and ``attrs["relabel_permuted_fraction"]``.
+        metric: ``"adapt"`` (NumPyro's windowed adaptation, diagonal unless ``dense_mass``) or
+            ``"laplace"``: dense, fixed at :func:`laplace_inverse_mass` of the potential at the
+            (first) ``init``, only the step size adapted; needs ``init``. In ``attrs["metric"]``.
         nuts_kwargs: passed to ``numpyro.infer.NUTS`` (``max_tree_depth``,
             ``target_accept_prob``, ...).
 
@@ -89,6 +101,16 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init=None, num_warmup: int = 500,
         relabel = init is not None
     if relabel and init is None:
         raise ValueError("relabel: relabelling needs a reference labelling, pass init=")
+    if metric not in ("adapt", "laplace"):
+        raise ValueError(f"metric: expected 'adapt' or 'laplace', got {metric!r}")
+    if metric == "laplace":
+        if init is None:
+            raise ValueError("metric: 'laplace' is the curvature at a point estimate, pass init=")
+        own = {"dense_mass", "inverse_mass_matrix", "adapt_mass_matrix"}
+        clash = sorted(own & set(nuts_kwargs))
+        if clash:
+            raise ValueError(f"metric: 'laplace' sets {', '.join(clash)} itself; pass one or "
+                             "the other")
     d, params = _setup(spec, obs, act, lengths, init)
     prog = _programs(spec)
     key_init, key_run = jax.random.split(jax.random.key(seed))
@@ -98,6 +120,9 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init=None, num_warmup: int = 500,
         starts = [params] * (num_chains if inits is None else 1)
         starts += [_check_same_stats(spec, x, d, init_params_of) for x in (inits or [])[1:]]
         start = jax.tree.map(lambda *v: jnp.stack(v), *[prog.unconstrain(p, d) for p in starts])
+    if metric == "laplace":
+        nuts_kwargs = dict(nuts_kwargs, dense_mass=True, adapt_mass_matrix=False,
+                           inverse_mass_matrix=prog.laplace(jax.tree.map(lambda v: v[0], start), d))
     if num_chains == 1:
         start = jax.tree.map(lambda v: v[0], start)
     kernel = NUTS(potential_fn=lambda u: prog.potential(u, d), **nuts_kwargs)
@@ -118,7 +143,7 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init=None, num_warmup: int = 500,
     max_depth = int(max_depth[1] if isinstance(max_depth, tuple) else max_depth)
     for message in sampler_warnings(stats, max_depth):
         warnings.warn(message, SamplerWarning, stacklevel=2)
-    attrs = {"relabelled": 0, "max_tree_depth": max_depth}
+    attrs = {"relabelled": 0, "max_tree_depth": max_depth, "metric": metric}
     if relabel:
         draws, perms = relabel_draws(draws, params)
         stats["relabel_permutation"] = perms
@@ -136,6 +161,7 @@ class _Programs(NamedTuple):
     constrain: object  # ({site: (chain, draw, ...)} unconstrained, design) -> params
     median_start: object  # (keys (C,), design) -> unconstrained prior medians (C, ...)
     log_lik: object  # ({site: (chain, draw, ...)}, design) -> (chain, draw, N)
+    laplace: object  # (unconstrained, design) -> dense inverse mass matrix (P, P)
 
 
 @functools.lru_cache(maxsize=16)
@@ -159,7 +185,20 @@ def _programs(spec: RARHMM) -> _Programs:
         constrain=jax.jit(per_draw(lambda u, d: constrain_fn(spec.model, args(d), {}, u))),
         median_start=jax.jit(jax.vmap(median, (0, None))),
         log_lik=jax.jit(per_draw(spec.log_joint)),
+        laplace=jax.jit(lambda u, d: laplace_inverse_mass(
+            lambda v: potential_energy(spec.model, args(d), {}, v), u)),
     )
+
+
+def laplace_inverse_mass(potential, u: dict, floor: float = 1e-8) -> jax.Array:
+    """``(P, P)``: the inverse Hessian of ``potential`` (a function of a dict of unconstrained
+    sites) at ``u``, over the sites flattened as NumPyro flattens them (``ravel_pytree``), with
+    its eigenvalues floored at ``floor`` times the largest so that it is positive definite where
+    ``u`` is not exactly a mode or a direction is flat."""
+    flat, unravel = ravel_pytree(u)
+    H = jax.hessian(lambda f: potential(unravel(f)))(flat)
+    lam, V = jnp.linalg.eigh((H + H.T) / 2)
+    return (V / jnp.maximum(lam, floor * lam.max())) @ V.T
 
 
 def sampler_warnings(stats: dict, max_tree_depth: int,
@@ -193,4 +232,5 @@ def _check_same_stats(spec, init, d, init_params_of):
     return params
 
 
-__all__ = ["MAX_DEPTH_FRACTION", "SamplerWarning", "fit_nuts", "sampler_warnings"]
+__all__ = ["MAX_DEPTH_FRACTION", "SamplerWarning", "fit_nuts", "laplace_inverse_mass",
+           "sampler_warnings"]
