@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hybrid_ppl import inference as inf
-from hybrid_ppl.inference import hmm
+from hybrid_ppl.inference import batching, hmm
 
 SHAPES = [(2, 4), (3, 5)]  # (K, T): few distinct shapes, JAX compiles dominate
 SEEDS = [0, 1, 2]
@@ -271,12 +271,12 @@ def test_chunked_batch_equals_one_piece(monkeypatch):
     def run():  # a fresh jit each time: the chunk size is chosen at trace time
         return jax.jit(lambda *a: kernels(*a))(lp, lt, ll, lengths, mask)
 
-    assert hmm._chunk_size(N, T, K) is None
+    assert batching._chunk_size(N, T, K) is None
     whole = run()
-    monkeypatch.setattr(hmm, "CHUNK_BYTES", 3 * 8 * (T - 1) * K * K)  # 3 sequences a chunk
-    assert hmm._chunk_size(N, T, K) == 3  # 2 chunks in the map, then a remainder of 1
-    calls, chunked_map = [], hmm._map_chunks
-    monkeypatch.setattr(hmm, "_map_chunks", lambda *a: calls.append(1) or chunked_map(*a))
+    monkeypatch.setattr(batching, "CHUNK_BYTES", 3 * 8 * (T - 1) * K * K)  # 3 sequences a chunk
+    assert batching._chunk_size(N, T, K) == 3  # 2 chunks in the map, then a remainder of 1
+    calls, chunked_map = [], batching._map_chunks
+    monkeypatch.setattr(batching, "_map_chunks", lambda *a: calls.append(1) or chunked_map(*a))
     chunked = run()
     assert len(calls) == 3
     for one, parts in zip(whole, chunked, strict=True):
@@ -428,3 +428,39 @@ def test_value_checks_are_skipped_under_jit():
     assert np.isfinite(f(lt * 1.0001))  # not normalised, but not checked when traced
     with pytest.raises(ValueError, match="log_trans: expected shape"):
         jax.jit(lambda lt: inf.smoother(lp, lt, ll))(lt[:2])
+
+
+# ------------------------------------------------------------------------------ shared helpers
+
+
+def test_logspace_helpers_match_numpy_and_have_finite_gradients():
+    """The one ``logsumexp`` (sequential, parallel and online passes) and the log-semiring
+    product: exact against numpy, ``-inf`` for an all ``-inf`` slice with zero, not NaN, grads."""
+    from hybrid_ppl.inference import logspace
+
+    rng = np.random.default_rng(17)
+    x = rng.normal(size=(3, 4)) * 50.0
+    x[1] = -np.inf
+    ref = np.array(jax.scipy.special.logsumexp(x, axis=1))
+    assert ref[1] == -np.inf
+    for flat in (False, True):
+        np.testing.assert_allclose(logspace._lse(jnp.asarray(x), 1, flat=flat), ref, rtol=1e-14)
+    g = jax.grad(lambda x: jnp.sum(jnp.where(jnp.arange(3) == 1, 0.0, logspace._lse(x, 1))))(
+        jnp.asarray(x)
+    )
+    assert np.all(np.isfinite(g)) and np.all(g[1] == 0)
+    a, b = rng.normal(size=(2, 3, 4)), rng.normal(size=(2, 4, 5))
+    want = np.log(np.einsum("nij,njk->nik", np.exp(a), np.exp(b)))
+    np.testing.assert_allclose(logspace._log_matmul(a, b), want, rtol=1e-13)
+
+
+def test_valid_steps_and_neutral_padding_for_one_sequence_and_a_batch():
+    from hybrid_ppl.inference import batching
+
+    assert batching._valid_steps(None, 4) is None
+    np.testing.assert_array_equal(batching._valid_steps(2, 4), [True, True, False, False])
+    v = batching._valid_steps(jnp.array([1, 4]), 4)
+    np.testing.assert_array_equal(v, [[True, False, False, False], [True] * 4])
+    lt = jnp.full((2, 3, 2, 2), jnp.nan)  # (N, T-1, K, K)
+    out = batching._neutral_padding(lt, v)
+    assert np.all(out[0] == 0) and np.all(np.isnan(out[1]))

@@ -1,8 +1,8 @@
 """Parallel-in-time filter and smoother (``lax.associative_scan``), time-varying transitions.
 
 Same arguments and outputs as the sequential functions in :mod:`.hmm`; O(log T) depth instead
-of O(T), at O(K^3) instead of O(K^2) work per step, so it pays off on accelerators, not on a
-2-core CPU (see benchmarks/README.md).
+of O(T), at O(K^3) instead of O(K^2) work per step, so it pays off on accelerators rather than on
+a CPU (see benchmarks/README.md).
 
 Algorithm. Step ``t`` is the log-matrix ``E_t[i, j] = log_trans[t-1, i, j] + log_lik[t, j]``
 (``E_0[i, j] = log_pi0[j] + log_lik[0, j]`` for every row ``i``), and chaining steps is the
@@ -16,8 +16,13 @@ log-matrix plus a scalar offset, so neither the matrices nor the normalised outp
 precision on long sequences; the log-semiring product is an exact ``logsumexp`` over the inner
 index (no probability-space underflow even with log-likelihoods of -1e4 per step).
 
-Padding (``length``) and missing observations (``mask``) behave exactly as in :mod:`.hmm`.
+Padding (``length``) and missing observations (``mask``) behave exactly as in :mod:`.hmm`
+(:mod:`.batching`: no likelihood at padded / missing steps, neutral padded transitions); the batch
+versions vmap the one-sequence kernels.
 """
+
+# jaxtyping shape strings are not forward references (jaxtyping FAQ)
+# ruff: noqa: F722
 
 from __future__ import annotations
 
@@ -26,50 +31,26 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jaxtyping import ArrayLike, Bool, Float, Int
 
-from .hmm import FilterResult, Posterior, _neutral_padding, _normalise, _prepare
+from .batching import _prepare_sequence, _vmap_sequences
+from .forward_backward import FilterResult, Posterior
+from .logspace import _log_matmul, _lse, _normalise, _shift
 from .validation import check_batch, check_sequence
-
-
-def _safe_max(x, axis):
-    m = jnp.max(x, axis=axis, keepdims=True)
-    return lax.stop_gradient(jnp.where(jnp.isfinite(m), m, 0.0))
-
-
-def _log_matmul(a, b):
-    """Log-semiring product: ``a (..., I, J)``, ``b (..., J, K)`` -> ``(..., I, K)``."""
-    s = a[..., :, :, None] + b[..., None, :, :]  # (..., I, J, K)
-    m = _safe_max(s, axis=-2)
-    return jnp.log(jnp.sum(jnp.exp(s - m), axis=-2)) + m[..., 0, :]
 
 
 def _combine(x, y):
     """``(L, o)`` elements (max-normalised log-matrix, offset); ``x`` precedes ``y`` in time."""
     (La, oa), (Lb, ob) = x, y
     L = _log_matmul(La, Lb)
-    s = _safe_max(L, axis=(-2, -1))
+    s = _shift(L, axis=(-2, -1))
     return L - s, oa + ob + s[..., 0, 0]
 
 
 def _elements(E):
     """``E (T, K, K)`` -> max-normalised elements ``(L (T, K, K), offset (T,))``."""
-    s = _safe_max(E, axis=(-2, -1))
+    s = _shift(E, axis=(-2, -1))
     return E - s, s[:, 0, 0]
-
-
-def _lse(x, axis=-1):
-    m = _safe_max(x, axis=axis)
-    return jnp.log(jnp.sum(jnp.exp(x - m), axis=axis)) + jnp.squeeze(m, axis)
-
-
-def _setup(log_pi0, log_trans, log_lik, mask, length):
-    T, K = log_lik.shape
-    valid, ll = _prepare(log_lik, mask, length)
-    if log_trans.ndim == 2:
-        log_trans = jnp.broadcast_to(log_trans, (T - 1, K, K))
-    if length is not None:
-        log_trans = _neutral_padding(log_trans, valid)
-    return valid, ll, log_trans
 
 
 def _parallel_forward(log_pi0, log_trans, ll, valid, length):
@@ -100,7 +81,7 @@ def _parallel_backward(log_trans, ll):
 
 def parallel_filter_kernel(log_pi0, log_trans, log_lik, mask=None, length=None):
     """Unchecked parallel filter for one sequence (see :func:`parallel_forward_filter`)."""
-    valid, ll, log_trans = _setup(log_pi0, log_trans, log_lik, mask, length)
+    valid, ll, log_trans = _prepare_sequence(log_trans, log_lik, mask, length)
     log_marginal, log_alpha = _parallel_forward(log_pi0, log_trans, ll, valid, length)
     return FilterResult(log_marginal, jnp.where(valid[:, None], log_alpha, -jnp.inf))
 
@@ -109,13 +90,13 @@ def parallel_smoother_kernel(
     log_pi0, log_trans, log_lik, mask=None, length=None, sum_pairwise=False
 ):
     """Unchecked parallel smoother for one sequence (see :func:`parallel_smoother`)."""
-    valid, ll, log_trans = _setup(log_pi0, log_trans, log_lik, mask, length)
+    valid, ll, log_trans = _prepare_sequence(log_trans, log_lik, mask, length)
     log_marginal, log_alpha = _parallel_forward(log_pi0, log_trans, ll, valid, length)
     log_beta = _parallel_backward(log_trans, ll)
     ls = log_alpha + log_beta
     smoothed = jnp.where(valid[:, None], jnp.exp(ls - _lse(ls)[:, None]), 0.0)
     lp = log_alpha[:-1, :, None] + log_trans + (ll + log_beta)[1:, None, :]
-    m = _safe_max(lp, axis=(-2, -1))
+    m = _shift(lp, axis=(-2, -1))
     pw = jnp.where(valid[1:, None, None], _normalise(jnp.exp(lp - m), (-2, -1)), 0.0)
     if sum_pairwise:
         pw = jnp.sum(pw, axis=0)
@@ -136,49 +117,61 @@ def _psmoother_jit(log_pi0, log_trans, log_lik, mask, length, sum_pairwise):
     return parallel_smoother_kernel(log_pi0, log_trans, log_lik, mask, length, sum_pairwise)
 
 
-def parallel_forward_filter(log_pi0, log_trans, log_lik, mask=None, length=None) -> FilterResult:
+def parallel_forward_filter(
+    log_pi0: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "T-1 K K"],
+    log_lik: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: Int[ArrayLike, ""] | None = None,
+) -> FilterResult:
     """Parallel-in-time :func:`~hybrid_ppl.inference.forward_filter` (same arguments/outputs)."""
     return _pfilter_jit(*check_sequence(log_pi0, log_trans, log_lik, mask, length))
 
 
 def parallel_smoother(
-    log_pi0, log_trans, log_lik, mask=None, length=None, *, sum_pairwise=False
+    log_pi0: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "T-1 K K"],
+    log_lik: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: Int[ArrayLike, ""] | None = None,
+    *,
+    sum_pairwise: bool = False,
 ) -> Posterior:
     """Parallel-in-time :func:`~hybrid_ppl.inference.smoother` (same arguments/outputs)."""
     args = check_sequence(log_pi0, log_trans, log_lik, mask, length)
     return _psmoother_jit(*args, sum_pairwise=sum_pairwise)
 
 
-def _axes(log_pi0, log_trans, mask, lengths):
-    return (
-        0 if log_pi0.ndim == 2 else None,
-        0 if log_trans.ndim == 4 else None,
-        0,
-        None if mask is None else 0,
-        None if lengths is None else 0,
-    )
-
-
 @jax.jit
 def _pfilter_batch_jit(log_pi0, log_trans, log_lik, lengths, mask):
-    ax = _axes(log_pi0, log_trans, mask, lengths)
-    return jax.vmap(parallel_filter_kernel, in_axes=ax)(log_pi0, log_trans, log_lik, mask, lengths)
+    return _vmap_sequences(parallel_filter_kernel, log_pi0, log_trans, log_lik, lengths, mask)
 
 
 @partial(jax.jit, static_argnames=("sum_pairwise",))
 def _psmoother_batch_jit(log_pi0, log_trans, log_lik, lengths, mask, sum_pairwise):
-    ax = _axes(log_pi0, log_trans, mask, lengths)
-    f = partial(parallel_smoother_kernel, sum_pairwise=sum_pairwise)
-    return jax.vmap(f, in_axes=ax)(log_pi0, log_trans, log_lik, mask, lengths)
+    args = (log_pi0, log_trans, log_lik, lengths, mask)
+    return _vmap_sequences(parallel_smoother_kernel, *args, sum_pairwise=sum_pairwise)
 
 
-def parallel_filter_batch(log_pi0, log_trans, log_lik, lengths=None, mask=None) -> FilterResult:
+def parallel_filter_batch(
+    log_pi0: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+    log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N T-1 K K"],
+    log_lik: Float[ArrayLike, "N T K"],
+    lengths: Int[ArrayLike, " N"] | None = None,
+    mask: Bool[ArrayLike, "N T"] | None = None,
+) -> FilterResult:
     """Parallel-in-time :func:`~hybrid_ppl.inference.filter_batch` (same arguments/outputs)."""
     return _pfilter_batch_jit(*check_batch(log_pi0, log_trans, log_lik, lengths, mask))
 
 
 def parallel_smoother_batch(
-    log_pi0, log_trans, log_lik, lengths=None, mask=None, *, sum_pairwise=False
+    log_pi0: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+    log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N T-1 K K"],
+    log_lik: Float[ArrayLike, "N T K"],
+    lengths: Int[ArrayLike, " N"] | None = None,
+    mask: Bool[ArrayLike, "N T"] | None = None,
+    *,
+    sum_pairwise: bool = False,
 ) -> Posterior:
     """Parallel-in-time :func:`~hybrid_ppl.inference.smoother_batch` (same arguments/outputs)."""
     args = check_batch(log_pi0, log_trans, log_lik, lengths, mask)
