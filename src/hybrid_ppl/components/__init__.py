@@ -14,10 +14,13 @@ from .controls import LinearFeedback
 from .dynamics import AutoRegressive
 from .initial import InitialState
 from .regression import GaussianRegression
+from .source_recurrent import SourceRecurrent
+from .student_t import StudentTAutoRegressive
 from .transitions import Linear, Neural, Polynomial, Recurrent, Stationary, Sticky
 
 __all__ = [
     "AutoRegressive", "ControlsComponent", "DynamicsComponent", "GaussianRegression",
     "InitialState", "InitialStateComponent", "Linear", "LinearFeedback", "Neural", "Polynomial",
-    "Recurrent", "Stationary", "Sticky", "TransitionStats", "TransitionsComponent",
+    "Recurrent", "SourceRecurrent", "Stationary", "Sticky", "StudentTAutoRegressive",
+    "TransitionStats", "TransitionsComponent",
 ]

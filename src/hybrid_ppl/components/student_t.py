@@ -1,0 +1,152 @@
+"""Auto-regressive dynamics with multivariate Student-t noise, fitted by EM with latent scale
+weights.
+
+For t >= L, with z = z_t and the features ``X_t`` of :class:`~hybrid_ppl.components.AutoRegressive`:
+
+    x_t | z = k  ~  StudentT_D(nu, W_k X_t, Sigma_k)
+
+i.e. the Gaussian scale mixture ``x_t | w ~ N(W_k X_t, Sigma_k / w)``, ``w ~ Gamma(nu/2, nu/2)``.
+Same sites as the Gaussian dynamics (``dyn_weights``, ``dyn_cov`` -- here the *scale* matrix,
+whose covariance is ``nu / (nu - 2) Sigma`` for nu > 2 -- or ``dyn_var``) and the same
+matrix-normal / inverse-Wishart prior; ``nu`` (``dof``) is a fixed hyperparameter.
+
+EM: given the regime responsibilities ``gamma_t(k)``, the expected scale weights are
+``E[w_tk | x_t, z_t = k] = (nu + D) / (nu + delta_tk)`` with ``delta_tk`` the Mahalanobis
+distance of the residual, and the M-step for (W, Sigma) given them is the conjugate weighted
+regression: the quadratic terms weighted by ``gamma_t(k) E[w_tk]``, the log-determinant by
+``gamma_t(k)``. Each M-step runs ``inner_steps`` such reweightings (each is an EM step of the
+weighted Student-t regression, so it cannot lower ``sum_tk gamma_t(k) log t(x_t) + log prior``),
+starting from the better of the current estimate and the Gaussian closed form, and keeps the
+result only if it does not lower that objective: a generalised M-step, so EM stays monotone.
+A gross outlier gets a weight ~ (nu + D) / delta, so it barely moves the fit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpyro.distributions as dist
+from jax.scipy.special import gammaln
+from numpyro.infer.util import log_density
+
+from ..data import is_int
+from .dynamics import _PREFIX, AutoRegressive
+
+
+@dataclass(frozen=True)
+class StudentTAutoRegressive(AutoRegressive):
+    """:class:`~hybrid_ppl.components.AutoRegressive` with multivariate Student-t noise.
+
+    Args (besides those of AutoRegressive): dof (nu > 0, fixed); inner_steps (>= 1)
+    reweighting steps per M-step. The prior must be the conjugate
+    :class:`~hybrid_ppl.components.GaussianRegression` (its closed form is what each
+    reweighting solves).
+    """
+
+    dof: float = 4.0
+    inner_steps: int = 3
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not (float(self.dof) > 0 and math.isfinite(float(self.dof))):
+            raise ValueError(f"dof: expected a positive finite number, got {self.dof!r}")
+        if not is_int(self.inner_steps, 1):
+            raise ValueError(f"inner_steps: expected an integer >= 1, got {self.inner_steps!r}")
+        if not self.prior.conjugate:
+            raise ValueError(f"prior: StudentTAutoRegressive needs the conjugate "
+                             f"GaussianRegression prior, got {type(self.prior).__name__}")
+
+    @property
+    def m_step_route(self) -> str:
+        return f"closed form (Student-t scale weights, {self.inner_steps} reweightings)"
+
+    # ---- likelihood ----------------------------------------------------------------------------
+    def _mahalanobis(self, params: dict, X, obs):
+        """``delta (..., K)`` of the residuals and ``logdet (K,)`` of the scale matrices."""
+        W = params[f"{_PREFIX}_weights"]
+        resid = obs[..., None, :] - jnp.einsum("...f,kdf->...kd", X, W)
+        if self.prior.noise == "full":
+            L = jnp.linalg.cholesky(params[f"{_PREFIX}_cov"])  # (K, D, D)
+            D = L.shape[-1]
+            L_inv = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(jnp.eye(D), L.shape),
+                                                      lower=True)
+            logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), -1)
+            delta = jnp.sum(jnp.einsum("kde,...ke->...kd", L_inv, resid) ** 2, -1)
+        else:
+            var = params[f"{_PREFIX}_var"]
+            logdet = jnp.sum(jnp.log(var), -1)
+            delta = jnp.sum(resid**2 / var, -1)
+        return delta, logdet
+
+    def log_lik(self, params: dict, X, obs):
+        """(..., K) log StudentT_D(x_t | nu, W_k X_t, Sigma_k)."""
+        nu, D = float(self.dof), obs.shape[-1]
+        delta, logdet = self._mahalanobis(params, X, obs)
+        const = gammaln((nu + D) / 2) - gammaln(nu / 2) - 0.5 * D * math.log(nu * math.pi)
+        return const - 0.5 * logdet - 0.5 * (nu + D) * jnp.log1p(delta / nu)
+
+    def distribution(self, params: dict, mean, cov):
+        """The law of x_t in one regime: ``StudentT_D(nu, mean, cov)`` (cov the scale)."""
+        return dist.MultivariateStudentT(float(self.dof), mean, jnp.linalg.cholesky(cov))
+
+    def scale_weights(self, params: dict, X, obs):
+        """``E[w | x_t, z_t = k] = (nu + D) / (nu + delta_tk)`` -> (..., K)."""
+        delta, _ = self._mahalanobis(params, X, obs)
+        return (self.dof + obs.shape[-1]) / (self.dof + delta)
+
+    # ---- M-step ----------------------------------------------------------------------------------
+    def _weighted_map(self, gamma, w, X, y, noise_level):
+        """Joint MAP of (W, Sigma) per regime under the conjugate prior for the scale mixture
+        with known scale weights: quadratic terms weighted by ``gamma * w``, log-determinants by
+        ``gamma``."""
+        prior = self.prior
+        F, D = X.shape[-1], y.shape[-1]
+        psi = prior.psi(noise_level)
+        lead = "".join(chr(ord("a") + i) for i in range(X.ndim - 1))
+        gw = gamma * w
+        n = jnp.einsum(f"{lead}k->k", gamma)
+        Sxx = jnp.einsum(f"{lead}k,{lead}f,{lead}g->kfg", gw, X, X)
+        Syx = jnp.einsum(f"{lead}k,{lead}d,{lead}f->kdf", gw, y, X)
+        Syy = jnp.einsum(f"{lead}k,{lead}d,{lead}e->kde", gw, y, y)
+        A = Sxx + prior.weight_precision * jnp.eye(F)
+        W = jnp.swapaxes(jnp.linalg.solve(A, jnp.swapaxes(Syx, -1, -2)), -1, -2)
+        resid = Syy - jnp.einsum("kdf,kef->kde", W, Syx)
+        resid = 0.5 * (resid + jnp.swapaxes(resid, -1, -2))
+        if prior.noise == "full":
+            nu0 = D + prior.noise_dof
+            cov = (psi * jnp.eye(D) + resid) / (n + F + nu0 + D + 1)[:, None, None]
+            return {f"{_PREFIX}_weights": W, f"{_PREFIX}_cov": cov}
+        a, b = prior.noise_dof / 2, psi / 2
+        var = (2 * b + jnp.diagonal(resid, axis1=-2, axis2=-1)) / (n + F + 2 * a + 2)[:, None]
+        return {f"{_PREFIX}_weights": W, f"{_PREFIX}_var": var}
+
+    def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
+        """Generalised M-step from responsibilities ``weights (N, T, K)``: ``inner_steps``
+        reweightings of the conjugate regression from the better of ``params`` (the estimate
+        the E-step used) and the Gaussian closed form; never lowers the objective."""
+        K, D, F = weights.shape[-1], obs.shape[-1], X.shape[-1]
+
+        def objective(sites):
+            prior = log_density(
+                lambda: self.prior.sample(_PREFIX, K, D, F, noise_level), (), {}, sites)[0]
+            return jnp.sum(weights * self.log_lik(sites, X, obs)) + prior
+
+        def better(a, fa, b, fb):  # a where it is at least as good as b (and finite)
+            ok = jnp.isfinite(fa) & (fa >= fb)
+            return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b), jnp.where(ok, fa, fb)
+
+        x0 = self._weighted_map(weights, jnp.ones_like(weights), X, obs, noise_level)
+        f0 = objective(x0)
+        if params is not None:
+            current = {k: params[k] for k in x0}
+            x0, f0 = better(current, objective(current), x0, f0)
+
+        def reweight(sites, _):
+            w = self.scale_weights(sites, X, obs)
+            return self._weighted_map(weights, w, X, obs, noise_level), None
+
+        new, _ = jax.lax.scan(reweight, x0, None, length=self.inner_steps)
+        return better(new, objective(new), x0, f0)[0]
