@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from .batching import _prepare_sequence, _vmap_sequences
+from .batching import _mask_steps, _prepare_sequence, _vmap_sequences
 from .forward_backward import FilterResult, Posterior
 from .logspace import _log_matmul, _lse, _normalise, _shift
 from .validation import check_batch, check_sequence
@@ -83,7 +83,7 @@ def parallel_filter_kernel(log_pi0, log_trans, log_lik, mask=None, length=None):
     """Unchecked parallel filter for one sequence (see :func:`parallel_forward_filter`)."""
     valid, ll, log_trans = _prepare_sequence(log_trans, log_lik, mask, length)
     log_marginal, log_alpha = _parallel_forward(log_pi0, log_trans, ll, valid, length)
-    return FilterResult(log_marginal, jnp.where(valid[:, None], log_alpha, -jnp.inf))
+    return FilterResult(log_marginal, _mask_steps(log_alpha, valid, -jnp.inf))
 
 
 def parallel_smoother_kernel(
@@ -94,13 +94,13 @@ def parallel_smoother_kernel(
     log_marginal, log_alpha = _parallel_forward(log_pi0, log_trans, ll, valid, length)
     log_beta = _parallel_backward(log_trans, ll)
     ls = log_alpha + log_beta
-    smoothed = jnp.where(valid[:, None], jnp.exp(ls - _lse(ls)[:, None]), 0.0)
+    smoothed = _mask_steps(jnp.exp(ls - _lse(ls)[:, None]), valid, 0.0)
     lp = log_alpha[:-1, :, None] + log_trans + (ll + log_beta)[1:, None, :]
     m = _shift(lp, axis=(-2, -1))
     pw = jnp.where(valid[1:, None, None], _normalise(jnp.exp(lp - m), (-2, -1)), 0.0)
     if sum_pairwise:
         pw = jnp.sum(pw, axis=0)
-    log_filtered = jnp.where(valid[:, None], log_alpha, -jnp.inf)
+    log_filtered = _mask_steps(log_alpha, valid, -jnp.inf)
     return Posterior(log_marginal, log_filtered, smoothed, pw)
 
 
