@@ -265,3 +265,11 @@ def test_new_components_save_and_load(both_fit, tmp_path):
     back = hp.FitResult.load(tmp_path / "f.npz")
     assert back.spec == fit.spec and back.m_steps == fit.m_steps
     np.testing.assert_allclose(back.log_likelihood(obs), fit.log_likelihood(obs), rtol=1e-12)
+
+
+def test_forecast_draws_refuses_a_noise_law_it_does_not_sample(both_fit):
+    """``hp.forecast_draws`` adds Gaussian noise; for Student-t dynamics its bands would be too
+    narrow, so it says so instead of returning them."""
+    _, obs, fit = both_fit
+    with pytest.raises(ValueError, match="model: forecast_draws adds Gaussian"):
+        hp.forecast_draws(fit, obs[:1], horizon=2, num_samples_per_draw=2)

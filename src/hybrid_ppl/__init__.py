@@ -14,7 +14,9 @@ from hybrid_ppl.components import (  # noqa: E402
     InitialState,
     LinearFeedback,
     Recurrent,
+    SourceRecurrent,
     Stationary,
+    StudentTAutoRegressive,
 )
 from hybrid_ppl.fit import FitResult, fit_em, fit_em_many, fit_map, fit_nuts  # noqa: E402
 from hybrid_ppl.fit.mcmc import SamplerWarning  # noqa: E402
@@ -34,7 +36,8 @@ __version__ = "0.1.0"
 __all__ = [
     "ARHMM", "AutoRegressive", "Comparison", "FitResult", "GaussianRegression",
     "HybridController", "InitialState",
-    "LinearFeedback", "RARHMM", "Recurrent", "SamplerWarning", "Stationary", "compare_models",
+    "LinearFeedback", "RARHMM", "Recurrent", "SamplerWarning", "SourceRecurrent", "Stationary",
+    "StudentTAutoRegressive", "compare_models",
     "components", "controls", "coverage", "dynamics",
     "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map",
     "fit_nuts", "forecast_bands", "forecast_draws", "inference", "permute_params",

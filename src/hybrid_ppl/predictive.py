@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import inference
+from .components import AutoRegressive
 from .data import Standardization, is_int
 from .fit.result import FitResult
 from .forecast import check_clip
@@ -201,11 +202,17 @@ def _flat(sampler, key, shape):
 def _model(model):
     """``(spec, input_stats or None, point params or None)``."""
     if isinstance(model, FitResult):
-        return model.spec, model.input_stats, model
-    if isinstance(model, RARHMM):
-        return model, None, None
-    raise ValueError(f"model: expected a FitResult or an RARHMM spec, got "
-                     f"{type(model).__name__}")
+        spec, stats, point = model.spec, model.input_stats, model
+    elif isinstance(model, RARHMM):
+        spec, stats, point = model, None, None
+    else:
+        raise ValueError(f"model: expected a FitResult or an RARHMM spec, got "
+                         f"{type(model).__name__}")
+    if type(spec.dynamics).distribution is not AutoRegressive.distribution:
+        raise ValueError(f"model: forecast_draws adds Gaussian dynamics noise, and "
+                         f"{type(spec.dynamics).__name__} has its own noise law; draw its "
+                         "futures with FitResult.sample or Predictive(spec.model)")
+    return spec, stats, point
 
 
 def _stats(spec: RARHMM, input_stats) -> Standardization:
