@@ -135,21 +135,25 @@ class GaussianRegression:
         var = params[f"{prefix}_var"]
         return var[..., None] * jnp.eye(var.shape[-1])
 
-    def log_lik(self, params: dict, prefix: str, X, y):
-        """log N(y | W_k X, Sigma_k) for every state: X (..., F), y (..., D) -> (..., K)."""
+    def mahalanobis(self, params: dict, prefix: str, X, y):
+        """``(delta (..., K), logdet (K,))``: the squared Mahalanobis distance of the residuals
+        ``y - W_k X`` under ``Sigma_k`` and ``log det Sigma_k``; X (..., F), y (..., D)."""
         W = params[f"{prefix}_weights"]
         resid = y[..., None, :] - jnp.einsum("...f,kdf->...kd", X, W)
-        D = y.shape[-1]
         if self.noise == "full":
             L = jnp.linalg.cholesky(params[f"{prefix}_cov"])  # (K, D, D)
+            D = L.shape[-1]
             L_inv = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(jnp.eye(D), L.shape),
                                                       lower=True)
             logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), -1)
-            quad = jnp.sum(jnp.einsum("kde,...ke->...kd", L_inv, resid) ** 2, -1)
-        else:
-            var = params[f"{prefix}_var"]
-            logdet = jnp.sum(jnp.log(var), -1)
-            quad = jnp.sum(resid**2 / var, -1)
+            return jnp.sum(jnp.einsum("kde,...ke->...kd", L_inv, resid) ** 2, -1), logdet
+        var = params[f"{prefix}_var"]
+        return jnp.sum(resid**2 / var, -1), jnp.sum(jnp.log(var), -1)
+
+    def log_lik(self, params: dict, prefix: str, X, y):
+        """log N(y | W_k X, Sigma_k) for every state: X (..., F), y (..., D) -> (..., K)."""
+        quad, logdet = self.mahalanobis(params, prefix, X, y)
+        D = y.shape[-1]
         return -0.5 * (D * _LOG_2PI + logdet + quad)
 
     # ---- M-step ---------------------------------------------------------------------------

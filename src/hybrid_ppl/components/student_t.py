@@ -66,20 +66,7 @@ class StudentTAutoRegressive(AutoRegressive):
     # ---- likelihood ----------------------------------------------------------------------------
     def _mahalanobis(self, params: dict, X, obs):
         """``delta (..., K)`` of the residuals and ``logdet (K,)`` of the scale matrices."""
-        W = params[f"{_PREFIX}_weights"]
-        resid = obs[..., None, :] - jnp.einsum("...f,kdf->...kd", X, W)
-        if self.prior.noise == "full":
-            L = jnp.linalg.cholesky(params[f"{_PREFIX}_cov"])  # (K, D, D)
-            D = L.shape[-1]
-            L_inv = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(jnp.eye(D), L.shape),
-                                                      lower=True)
-            logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), -1)
-            delta = jnp.sum(jnp.einsum("kde,...ke->...kd", L_inv, resid) ** 2, -1)
-        else:
-            var = params[f"{_PREFIX}_var"]
-            logdet = jnp.sum(jnp.log(var), -1)
-            delta = jnp.sum(resid**2 / var, -1)
-        return delta, logdet
+        return self.prior.mahalanobis(params, _PREFIX, X, obs)
 
     def log_lik(self, params: dict, X, obs):
         """(..., K) log StudentT_D(x_t | nu, W_k X_t, Sigma_k)."""
