@@ -172,12 +172,17 @@ class GaussianRegression:
                              "the current estimate")
         return gradient_m_step(self, prefix, params, weights, X, y, noise_level, closed)
 
-    def _closed_form(self, prefix: str, weights, X, y, noise_level=None) -> dict:
-        """Joint MAP of (W, Sigma) per state under the conjugate prior."""
+    def _closed_form(self, prefix: str, weights, X, y, noise_level=None,
+                     scale_weights=None) -> dict:
+        """Joint MAP of (W, Sigma) per state under the conjugate prior. ``scale_weights`` (as
+        ``weights``): known precision scales of a Gaussian scale mixture (a Student-t's latent
+        weights), which weight the quadratic terms but not the counts."""
         F, D = X.shape[-1], y.shape[-1]
         psi = self.psi(noise_level)
         lead = "".join(chr(ord("a") + i) for i in range(X.ndim - 1))
         n = jnp.einsum(f"{lead}k->k", weights)
+        if scale_weights is not None:
+            weights = weights * scale_weights
         Sxx = jnp.einsum(f"{lead}k,{lead}f,{lead}g->kfg", weights, X, X)
         Syx = jnp.einsum(f"{lead}k,{lead}d,{lead}f->kdf", weights, y, X)
         Syy = jnp.einsum(f"{lead}k,{lead}d,{lead}e->kde", weights, y, y)

@@ -89,26 +89,7 @@ class StudentTAutoRegressive(AutoRegressive):
         """Joint MAP of (W, Sigma) per regime under the conjugate prior for the scale mixture
         with known scale weights: quadratic terms weighted by ``gamma * w``, log-determinants by
         ``gamma``."""
-        prior = self.prior
-        F, D = X.shape[-1], y.shape[-1]
-        psi = prior.psi(noise_level)
-        lead = "".join(chr(ord("a") + i) for i in range(X.ndim - 1))
-        gw = gamma * w
-        n = jnp.einsum(f"{lead}k->k", gamma)
-        Sxx = jnp.einsum(f"{lead}k,{lead}f,{lead}g->kfg", gw, X, X)
-        Syx = jnp.einsum(f"{lead}k,{lead}d,{lead}f->kdf", gw, y, X)
-        Syy = jnp.einsum(f"{lead}k,{lead}d,{lead}e->kde", gw, y, y)
-        A = Sxx + prior.weight_precision * jnp.eye(F)
-        W = jnp.swapaxes(jnp.linalg.solve(A, jnp.swapaxes(Syx, -1, -2)), -1, -2)
-        resid = Syy - jnp.einsum("kdf,kef->kde", W, Syx)
-        resid = 0.5 * (resid + jnp.swapaxes(resid, -1, -2))
-        if prior.noise == "full":
-            nu0 = D + prior.noise_dof
-            cov = (psi * jnp.eye(D) + resid) / (n + F + nu0 + D + 1)[:, None, None]
-            return {f"{_PREFIX}_weights": W, f"{_PREFIX}_cov": cov}
-        a, b = prior.noise_dof / 2, psi / 2
-        var = (2 * b + jnp.diagonal(resid, axis1=-2, axis2=-1)) / (n + F + 2 * a + 2)[:, None]
-        return {f"{_PREFIX}_weights": W, f"{_PREFIX}_var": var}
+        return self.prior._closed_form(_PREFIX, gamma, X, y, noise_level, scale_weights=w)
 
     def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
         """Generalised M-step from responsibilities ``weights (N, T, K)``: ``inner_steps``
