@@ -1,4 +1,4 @@
-"""Bouncing ball, pendulum and cart-pole (PROTOCOL.md section 1) as pure JAX + gymnasium.
+"""Bouncing ball, pendulum and cart-pole (docs/protocol.md, "Systems") as pure JAX + gymnasium.
 
 One source of truth: each system module (:mod:`.ball`, :mod:`.pendulum`, :mod:`.cartpole`)
 holds the physics as pure functions of a frozen ``Params`` pytree::

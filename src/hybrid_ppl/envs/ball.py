@@ -1,4 +1,4 @@
-"""Bouncing ball (PROTOCOL.md section 1).
+"""Bouncing ball (docs/protocol.md, "Systems").
 
 State ``[h, hdot]``, ``hddot = -g + u``, RK4 with ``dt = 0.05``; after a step that ends with
 ``h <= 0`` and ``hdot < 0``: ``h = 0``, ``hdot = -0.8 hdot``. The ball is unactuated: the action

@@ -1,4 +1,4 @@
-"""Cart-pole with a continuous force input, ``th = 0`` upright (PROTOCOL.md section 1).
+"""Cart-pole with a continuous force input, ``th = 0`` upright (docs/protocol.md, "Systems").
 
 State ``[x, th, xdot, thdot]``, action ``[u]`` (force on the cart), no friction:
 ``thddot = [g sin th + cos th (-u - mp l thdot^2 sin th) / mt] / [l (4/3 - mp cos^2 th / mt)]``,

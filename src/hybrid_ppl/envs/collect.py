@@ -150,7 +150,7 @@ def _collect(env, seed, num_rollouts, num_steps, *, observation, init, params, i
 def random_rollouts(env, seed, num_rollouts: int = 25, num_steps: int | None = None, *,
                     observation: str = "joint", init: str = "global", params=None,
                     init_state=None) -> "Dataset":
-    """Exploration data (PROTOCOL.md section 2): ``u ~ U[-umax, umax]`` i.i.d. at every step.
+    """Exploration data (docs/protocol.md, "Data"): ``u ~ U[-umax, umax]`` i.i.d. at every step.
 
     Args:
         env: system name (``"ball"``, ``"pendulum"``, ``"cartpole"``), gymnasium id or module.
@@ -294,7 +294,7 @@ class Dataset:
 def splits(num_total: int = 25, num_per_split: int = 10, num_splits: int = 24,
            seed: int = 0) -> np.ndarray:
     """``(num_splits, num_per_split)`` sorted rollout indices, each row distinct in
-    ``[0, num_total)`` (PROTOCOL.md section 2: 24 random subsets of 10 of 25), reproducible."""
+    ``[0, num_total)`` (docs/protocol.md, "Data": 24 random subsets of 10 of 25), reproducible."""
     num_total = _positive_int(num_total, "num_total")
     num_per_split = _positive_int(num_per_split, "num_per_split")
     num_splits = _positive_int(num_splits, "num_splits")

@@ -1,4 +1,4 @@
-"""Torque-limited pendulum, ``th = 0`` upright (PROTOCOL.md section 1).
+"""Torque-limited pendulum, ``th = 0`` upright (docs/protocol.md, "Systems").
 
 State ``[th, thdot]`` (``th`` is not wrapped in the state), action ``[u]``:
 ``thddot = 3 g / (2 l) sin th + 3 / (m l^2) (u - k thdot)``, RK4 with ``dt = 0.01``,
