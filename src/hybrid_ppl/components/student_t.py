@@ -88,7 +88,7 @@ class StudentTAutoRegressive(AutoRegressive):
     def _weighted_map(self, gamma, w, X, y, noise_level):
         """Joint MAP of (W, Sigma) per regime under the conjugate prior for the scale mixture
         with known scale weights: quadratic terms weighted by ``gamma * w``, log-determinants by
-        ``gamma``."""
+        ``gamma`` (``w=None``: the Gaussian closed form)."""
         return self.prior._closed_form(_PREFIX, gamma, X, y, noise_level, scale_weights=w)
 
     def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
@@ -106,7 +106,7 @@ class StudentTAutoRegressive(AutoRegressive):
             ok = jnp.isfinite(fa) & (fa >= fb)
             return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b), jnp.where(ok, fa, fb)
 
-        x0 = self._weighted_map(weights, jnp.ones_like(weights), X, obs, noise_level)
+        x0 = self._weighted_map(weights, None, X, obs, noise_level)
         f0 = objective(x0)
         if params is not None:
             current = {k: params[k] for k in x0}
