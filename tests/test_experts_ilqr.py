@@ -157,3 +157,18 @@ def test_label_along_a_trajectory_is_the_experts_law(tmp_path):
     assert np.all(np.abs(moved) <= umax) and not np.allclose(moved, labels)
     with pytest.raises(ValueError, match="states"):
         expert.label(states[:, :1])
+
+
+@pytest.mark.parametrize("system", [pendulum, cartpole])
+def test_action_weight_replaces_the_costs_weight_on_u(system):
+    s, u = system.STATE_DIM, system.ACT_DIM
+    rng = np.random.default_rng(1)
+    x, a = rng.normal(size=s), rng.uniform(-1.0, 1.0, size=u)
+    same = ilqr.unpack(np.asarray(ilqr.node_function(system)(x, a)), s, u)
+    heavy = ilqr.unpack(np.asarray(ilqr.node_function(system, 0.5)(x, a)), s, u)
+    state_cost = float(system.cost(x, np.zeros(u)))
+    assert float(same["cost"]) == pytest.approx(float(system.cost(x, a)), rel=1e-12)
+    assert float(heavy["cost"]) == pytest.approx(state_cost + 0.5 * float(a @ a), rel=1e-12)
+    np.testing.assert_allclose(heavy["Luu"], 1.0 * np.eye(u), atol=1e-12)
+    np.testing.assert_allclose(heavy["Lx"], same["Lx"], atol=1e-12)
+    np.testing.assert_allclose(heavy["xnext"], same["xnext"], atol=1e-14)

@@ -23,6 +23,16 @@ The expert (:func:`demonstrations`), per rollout of the protocol
 
 The gains ``G_t`` applied at every step (the LQR's ``-K`` there) are recorded ``(N, T, U, S)``.
 
+The planner's stage cost is the system's own (``system.cost``) unless ``Settings.action_weight``
+replaces its weight on ``u^2``. Cart-pole (:data:`SETTINGS`) uses both knobs: it re-plans every
+step (``replan=1``, one warm-started FDDP iteration, horizon 150: model-predictive control) on
+ten times the task's action weight (0.1). Its swing-ups are then less saturated and alike from
+start to start (one energy pump, the LQR reached after 84-99 steps), so its action is close to
+one function of the state, which a stationary hybrid policy can imitate; the expert it replaced
+(horizon 300, re-planned every 10 steps, the task's cost) swung up with one to three pumps and
+distilled into hybrid policies that failed about half the time
+(``results/distill/ilqr-cartpole-variants.md``).
+
 Requires the optional extra ``[experts]`` (crocoddyl).
 """
 
@@ -58,15 +68,22 @@ class Settings:
     lqr_enter_factor: float  # switch to the upright LQR when x^T P x < factor * c, c: the
     # largest LQR value level whose ellipse keeps u = -K x inside the torque box
     lqr_exit_factor: float  # leave the LQR (re-plan) when x^T P x > factor * c
+    action_weight: float | None = None  # the planner's weight on u^2 in its stage cost
+    # (None: the system's own cost); the upright LQR keeps the system's cost
 
 
 SETTINGS = {
     "pendulum": Settings(horizon=300, replan=10, maxiter_first=10, maxiter_replan=20,
                          maxiter_nominal=200, terminal_weight=100.0, lqr_enter_factor=50.0,
                          lqr_exit_factor=300.0),
-    "cartpole": Settings(horizon=300, replan=10, maxiter_first=5, maxiter_replan=3,
+    # cart-pole: model-predictive (re-plan every step, one warm-started iteration) on a
+    # planner cost with 10x the task's action weight. The earlier expert (horizon=300,
+    # replan=10, maxiter_replan=3, the task's cost) also succeeded on every start, but its
+    # saturated one-to-three-pump swing-ups distilled into hybrid policies that succeeded on at
+    # most 29 of 50 starts (results/distill/ilqr-cartpole-variants.md)
+    "cartpole": Settings(horizon=150, replan=1, maxiter_first=5, maxiter_replan=1,
                          maxiter_nominal=300, terminal_weight=1000.0, lqr_enter_factor=50.0,
-                         lqr_exit_factor=300.0),
+                         lqr_exit_factor=300.0, action_weight=0.1),
 }
 
 
@@ -81,16 +98,21 @@ def _model_params(system):
     return dataclasses.replace(system.Params(), umax=np.inf)
 
 
-def node_function(system):
+def node_function(system, action_weight: float | None = None):
     """Jitted ``(x (S,), u (U,)) -> flat (S + 1 + S*S + S*U + S + U + S*S + S*U + U*U,)`` of
-    ``[xnext, cost, Fx, Fu, Lx, Lu, Lxx, Lxu, Luu]`` (row-major blocks); see :func:`unpack`."""
+    ``[xnext, cost, Fx, Fu, Lx, Lu, Lxx, Lxu, Luu]`` (row-major blocks); see :func:`unpack`.
+    The stage cost is ``system.cost(x, u)``; with ``action_weight`` it is ``system.cost(x, 0) +
+    action_weight * |u|^2`` instead (both systems' costs are a state term plus a weight times
+    ``u^2``, so this replaces that weight)."""
     params = _model_params(system)
 
     def f(x, u):
         return system.step(params, x, u)
 
     def c(x, u):
-        return system.cost(x, u)
+        if action_weight is None:
+            return system.cost(x, u)
+        return system.cost(x, jnp.zeros_like(u)) + float(action_weight) * jnp.sum(u**2)
 
     def node(x, u):
         fx, fu = jax.jacfwd(f, argnums=(0, 1))(x, u)
@@ -114,8 +136,8 @@ def _layout(s: int, u: int) -> dict[str, tuple[slice, tuple[int, ...]]]:
 
 
 @functools.cache
-def _node(name: str):
-    return node_function(SYSTEMS[name])
+def _node(name: str, action_weight: float | None = None):
+    return node_function(SYSTEMS[name], action_weight)
 
 
 def unpack(flat: np.ndarray, s: int, u: int) -> dict[str, np.ndarray]:
@@ -313,7 +335,8 @@ def nominal_plan(system: str, settings: Settings):
     FDDP iterations. Returns read-only ``(xs (H+1, S), us (H, U), gains (H, U, S))`` and
     ``{"iterations", "seconds"}``."""
     sy = _system(system)
-    planner = Planner(sy, settings.horizon, settings.terminal_weight)
+    planner = Planner(sy, settings.horizon, settings.terminal_weight,
+                      _node(sy.NAME, settings.action_weight))
     xs, us, gains, iters, seconds = planner.plan(_hanging(sy, 1.0),
                                                  maxiter=settings.maxiter_nominal)
     for a in (xs, us, gains):
@@ -327,7 +350,8 @@ class Expert:
     def __init__(self, system, settings: Settings):
         self.system, self.settings = system, settings
         self.params = system.Params()
-        self.planner = Planner(system, settings.horizon, settings.terminal_weight)
+        self.planner = Planner(system, settings.horizon, settings.terminal_weight,
+                               _node(system.NAME, settings.action_weight))
         (xs, us, gains), self.nominal_stats = nominal_plan(system.NAME, settings)
         # mirror: u -> -u, x -> -x, so the gains are unchanged
         self.nominal = {1.0: (xs, us, gains), -1.0: (*_mirror(system, xs, us), gains)}
