@@ -46,7 +46,8 @@ def scores(fits, obs, act, horizons, em: bool):
 def oracle_nmse(fit, obs, act, h: int) -> float:
     """NMSE at horizon ``h`` of a rollout that follows the regimes of the Viterbi path of the TRUE
     test data (unavailable to a forecaster): what the fit's local dynamics can do when the
-    regime choice is right. Mean over sequences, the protocol's per-sequence normalisation."""
+    regime choice is right. Bounded like the study's forecasts (``sysid.FULL.clip``); mean over
+    sequences, the protocol's per-sequence normalisation."""
     m = fit.dynamics_matrices()
     A, B, c = m["A"][:, 0], m["B"], m["c"]
     z = fit.most_likely_states(obs, act)  # z[n, t] generates x_t from x_{t-1}
@@ -58,6 +59,7 @@ def oracle_nmse(fit, obs, act, h: int) -> float:
             k = z[n, j + 1:T - h + j + 1]
             x = np.einsum("sij,sj->si", A[k], x) + np.einsum("sij,sj->si", B[k],
                                                              act[n, j:T - h + j]) + c[k]
+            x = np.asarray(fit.input_stats.bound(x, sysid.FULL.clip))
         y = obs[n, h:]
         out.append(np.sum((y - x) ** 2) / np.sum((y - y.mean(0)) ** 2))
     return float(np.mean(out))
