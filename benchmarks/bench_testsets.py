@@ -39,8 +39,8 @@ DEFAULT_MODELS = {
 def scores(fits, obs, act, horizons, em: bool):
     """(num_fits, len(horizons)) mode-rollout NMSE of every fit on (obs, act)."""
     clip = {"clip": sysid.FULL.clip} if em else {}
-    return np.array([[f.nmse(obs, act, horizons=horizons, **clip)[h] for h in horizons]
-                     for f in fits])
+    rows = [f.nmse(obs, act, horizons=horizons, **clip) for f in fits]  # one forecast per fit
+    return np.array([[r[h] for h in horizons] for r in rows])
 
 
 def oracle_nmse(fit, obs, act, h: int) -> float:
