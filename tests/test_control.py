@@ -11,6 +11,7 @@ import pytest
 
 import hybrid_ppl as hp
 from hybrid_ppl import envs
+from hybrid_ppl.control import ControllerState
 from hybrid_ppl.envs import base, pendulum
 from hybrid_ppl.experiments import distill, distill_figures
 
@@ -68,6 +69,27 @@ def test_rollout_is_the_controller(closed_loop):
     np.testing.assert_allclose(ctrl.belief(carry), belief[1, 9], atol=1e-12)
 
 
+def test_fast_step_is_the_policy(fit, closed_loop):
+    """``step`` (the fit's own work hoisted out of the compiled call, the carry packed in one
+    buffer) is the same function as ``trace`` (the ``policy`` in a scan), here with a sampled
+    regime (the key's path; the mode's is checked above) and the actions' likelihood: actions,
+    regimes and beliefs at every step, and the carry's views."""
+    _, data = closed_loop
+    obs = data.obs[:, :5]
+    ctrl = hp.HybridController(fit, choice="sample", umax=UMAX, actions=True)
+    act, regimes, belief = ctrl.trace(obs, seed=2)
+    key = jax.random.split(jax.random.key(2), obs.shape[0])[1]  # trace's key of sequence 1
+    carry = ctrl.init()
+    for t in range(obs.shape[1]):
+        u, carry = ctrl.step(carry, obs[1, t], jax.random.fold_in(key, t))
+        np.testing.assert_allclose(np.asarray(u), act[1, t], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ctrl.belief(carry), belief[1, t], rtol=0, atol=1e-12)
+        assert int(carry.regime) == regimes[1, t] and int(carry.t) == t + 1
+    np.testing.assert_array_equal(np.asarray(carry.history[0]), obs[1, -1])
+    np.testing.assert_array_equal(np.asarray(carry.last_action), np.asarray(u))
+    np.testing.assert_array_equal(np.exp(np.asarray(carry.log_belief)), ctrl.belief(carry))
+
+
 def test_belief_is_the_models_filter(fit, closed_loop):
     """``actions=True``: the online belief equals the batch filter of the closed-loop model on
     the rollout; ``actions=False``: the filter of the same model without the control term."""
@@ -122,6 +144,11 @@ def test_bad_input(fit):
         ctrl.step(ctrl.init(), np.array([1.0, np.nan, 0.0]))
     with pytest.raises(ValueError, match="key"):
         hp.HybridController(fit, choice="sample").step(ctrl.init(), np.zeros(3))
+    with pytest.raises(ValueError, match="carry"):
+        ctrl.step(ctrl.init().packed, np.zeros(3))
+    with pytest.raises(ValueError, match="carry"):  # a carry of another layout (W = 2)
+        ctrl.step(ControllerState.pack(np.zeros(3), np.zeros((2, 3)), np.zeros(1), 0, 0),
+                  np.zeros(3))
     with pytest.raises(ValueError, match="obs"):
         ctrl.trace(np.zeros((2, 5, 2)))
 

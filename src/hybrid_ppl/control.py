@@ -16,21 +16,26 @@ At every control step t, with the new observation ``x_t``:
    the authors' code deploys), clipped to ``±umax``. Steps t < M see the missing history as
    copies of ``x_0``.
 
-Functional core (jittable, vmappable): :meth:`HybridController.init` -> carry,
-:meth:`HybridController.step` ``(carry, x, key) -> (u, carry)``; :attr:`~HybridController.policy`
-plugs into :func:`hybrid_ppl.envs.rollout` (``policy_state=ctrl.init()``,
-``policy_args=ctrl.policy_args``).
+Functional core (jittable, vmappable): :attr:`~HybridController.policy` with the carry
+:meth:`HybridController.init`, which plugs into :func:`hybrid_ppl.envs.rollout`
+(``policy_state=ctrl.init()``, ``policy_args=ctrl.policy_args``). From Python (a gymnasium loop),
+:meth:`HybridController.step` ``(carry, x, key) -> (u, carry)`` is the same function compiled
+for the lowest per-call latency: what depends on the fit alone (covariance factorisations,
+log-probabilities) is computed once when the step is compiled rather than on every call, and the
+carry is one buffer (:class:`ControllerState`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from functools import cached_property, partial
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import jaxpr_as_fun
+from jax.interpreters.partial_eval import partial_eval_jaxpr_nounits
 
 from .fit.result import FitResult
 from .model import RARHMM
@@ -38,16 +43,48 @@ from .model import RARHMM
 CHOICES = ("mode", "sample", "average")
 
 
-class ControllerState(NamedTuple):
-    """Carry of the controller: ``log_belief (K,)`` (of the last step), ``history (W, D)``
-    (``x_{t-1}, ..., x_{t-W}``, W = max(L, M, 1)), ``last_action (U,)``, ``regime ()`` (the one
-    the last action came from), ``t ()`` int32."""
+@partial(jax.tree_util.register_dataclass, data_fields=["packed"], meta_fields=["layout"])
+@dataclass(frozen=True)
+class ControllerState:
+    """Carry of the controller: one flat vector ``packed (..., S)`` (one buffer is the cheapest
+    carry to pass in and out of a jitted call) read through the views ``log_belief (K,)`` (of the
+    last step), ``history (W, D)`` (``x_{t-1}, ..., x_{t-W}``, W = max(L, M, 1)),
+    ``last_action (U,)``, ``regime ()`` (the one the last action came from) and ``t ()`` (both
+    int32, stored exactly as floats). ``layout = (K, W, D, U)``. Build one with :meth:`pack`."""
 
-    log_belief: jax.Array
-    history: jax.Array
-    last_action: jax.Array
-    regime: jax.Array
-    t: jax.Array
+    packed: jax.Array
+    layout: tuple[int, int, int, int] = field(metadata={"static": True})
+
+    @classmethod
+    def pack(cls, log_belief, history, last_action, regime, t) -> ControllerState:
+        history = jnp.asarray(history)
+        (W, D), batch = history.shape[-2:], history.shape[:-2]
+        parts = [log_belief, history.reshape(batch + (W * D,)), last_action,
+                 jnp.asarray(regime)[..., None], jnp.asarray(t)[..., None]]
+        packed = jnp.concatenate([jnp.asarray(p, float) for p in parts], -1)
+        return cls(packed, (jnp.shape(log_belief)[-1], W, D, jnp.shape(last_action)[-1]))
+
+    @property
+    def log_belief(self) -> jax.Array:
+        return self.packed[..., : self.layout[0]]
+
+    @property
+    def history(self) -> jax.Array:
+        K, W, D, _ = self.layout
+        return self.packed[..., K : K + W * D].reshape(self.packed.shape[:-1] + (W, D))
+
+    @property
+    def last_action(self) -> jax.Array:
+        K, W, D, U = self.layout
+        return self.packed[..., K + W * D : K + W * D + U]
+
+    @property
+    def regime(self) -> jax.Array:
+        return self.packed[..., -2].astype(jnp.int32)
+
+    @property
+    def t(self) -> jax.Array:
+        return self.packed[..., -1].astype(jnp.int32)
 
 
 @dataclass(frozen=True)
@@ -81,7 +118,7 @@ class HybridPolicy:
             b = b + jnp.where(carry.t >= M, spec.controls.log_lik(params, G, u), 0.0)
             b = b - jax.nn.logsumexp(b)
         new_hist = jnp.concatenate([x[None], hist[:-1]])
-        return u, ControllerState(b, new_hist, u, z.astype(jnp.int32), carry.t + 1)
+        return u, ControllerState.pack(b, new_hist, u, z, carry.t + 1)
 
 
 @dataclass(frozen=True)
@@ -134,16 +171,31 @@ class HybridController:
         """The carry before the first step."""
         s = self.spec
         W = max(s.dynamics.lags, s.controls.lags, 1)
-        zero = jnp.zeros((), jnp.int32)
-        return ControllerState(jnp.zeros(s.num_states), jnp.zeros((W, s.obs_dim)),
-                               jnp.zeros(s.act_dim), zero, zero)
+        return ControllerState.pack(jnp.zeros(s.num_states), jnp.zeros((W, s.obs_dim)),
+                                    jnp.zeros(s.act_dim), 0, 0)
 
     @cached_property
-    def _compiled(self):
-        """One jitted step with the parameters baked in: only ``(carry, x, key)`` cross the
-        dispatch boundary (the lowest per-call latency from Python)."""
-        args = self.policy_args
-        return jax.jit(lambda carry, x, key: self.policy(key, x, carry.t, carry, *args))
+    def _step(self):
+        """The Python-call step ``(packed, x[, key]) -> (u, packed)``: the policy with the fit's
+        arguments folded in (their own work hoisted, see :func:`_hoisted_jit`) and the carry as
+        one buffer."""
+        policy, carry0 = self.policy, self.init()
+        example = (carry0.packed, np.zeros(self.spec.obs_dim))
+        if self.choice == "sample":
+            example += (_KEY,)
+
+        def step(args, packed, x, key=_KEY):
+            carry = ControllerState(packed, carry0.layout)
+            u, carry = policy(key, x, carry.t, carry, *args)
+            return u, carry.packed
+
+        return _hoisted_jit(step, self.policy_args, *example)
+
+    @cached_property
+    def _checks(self):
+        """What :meth:`step` compares its inputs with: ``(layout, x shape, zeros (D,))``."""
+        D = self.spec.obs_dim
+        return self.init().layout, (D,), np.zeros(D)
 
     def step(self, carry: ControllerState, x, key=None):
         """One control step (jitted): ``x (D,)`` -> ``(u (U,), carry)``. ``key`` is needed for
@@ -153,16 +205,26 @@ class HybridController:
             for t in range(T):
                 u, carry = ctrl.step(carry, obs)
                 obs, *_ = env.step(np.asarray(u))
+
+        The same function as :attr:`policy` (and :meth:`trace`), compiled for the lowest
+        per-call latency (benchmarks/README.md, "Hybrid controller step latency").
         """
-        x = np.asarray(x, float)
-        if x.shape != (self.spec.obs_dim,) or not np.all(np.isfinite(x)):
+        layout, shape, zeros = self._checks
+        if type(carry) is not ControllerState or carry.layout != layout:
+            raise ValueError(f"carry: expected a ControllerState of this controller "
+                             f"(ctrl.init() or ctrl.step's), got {type(carry).__name__}")
+        x = np.asarray(x, np.float64)  # no copy when it is one already
+        # x . 0 is NaN exactly when x has a NaN or an infinite entry (and never overflows)
+        if x.shape != shape or not math.isfinite(x.dot(zeros)):
             raise ValueError(f"x: expected a finite ({self.spec.obs_dim},) observation, "
                              f"got shape {x.shape}")
-        if key is None:
-            if self.choice == "sample":
+        if self.choice == "sample":
+            if key is None:
                 raise ValueError("key: choice='sample' needs a jax random key")
-            key = _KEY
-        return self._compiled(carry, x, key)
+            u, packed = self._step(carry.packed, x, key)
+        else:
+            u, packed = self._step(carry.packed, x)
+        return u, ControllerState(packed, layout)
 
     def trace(self, obs, seed: int = 0):
         """Replay the controller over recorded observations ``obs (N, T, D)``: ``(act (N, T, U),
@@ -178,10 +240,46 @@ class HybridController:
     def belief(self, carry: ControllerState) -> np.ndarray:
         """The regime belief ``(K,)`` after the last step (``actions=True``: including that
         step's action)."""
-        return np.exp(np.asarray(carry.log_belief))
+        return np.exp(np.asarray(carry.packed)[..., : carry.layout[0]])
 
 
 _KEY = jax.random.key(0)
+
+
+def _hoisted_jit(fn, consts, *example):
+    """``jax.jit(functools.partial(fn, consts))`` for calls from Python, with every operation of
+    ``fn`` that depends on ``consts`` alone evaluated once, here, instead of on every call.
+
+    With the fit's parameters baked into a jitted step, XLA does not constant-fold what depends
+    on them alone: the covariances' Cholesky factorisations and triangular solves (LAPACK calls)
+    of the initial-state and dynamics likelihoods ran on every call, more than half of a step's
+    latency from Python. A compiled scan hoists them out of its loop; this does the same for a
+    single call, by partial evaluation of ``fn``'s jaxpr with ``consts`` known: the known part is
+    run once (jitted, as in the scan), its results become constants of the compiled rest.
+    ``example``: arguments with the shapes and dtypes of the calls.
+    """
+    c_leaves, c_tree = jax.tree.flatten(consts)
+    a_leaves, a_tree = jax.tree.flatten(example)
+    n = len(c_leaves)
+    out_tree = None
+
+    def flat(*leaves):
+        nonlocal out_tree
+        out = fn(jax.tree.unflatten(c_tree, leaves[:n]), *jax.tree.unflatten(a_tree, leaves[n:]))
+        out_leaves, out_tree = jax.tree.flatten(out)
+        return out_leaves
+
+    closed = jax.make_jaxpr(flat)(*c_leaves, *a_leaves)
+    known, rest, _, _ = partial_eval_jaxpr_nounits(closed, [False] * n + [True] * len(a_leaves),
+                                                   instantiate=True)
+    residuals = jax.jit(jaxpr_as_fun(known))(*c_leaves)  # instantiate=True: residuals only
+    rest = jaxpr_as_fun(rest)
+
+    @jax.jit
+    def hoisted(*args):
+        return jax.tree.unflatten(out_tree, rest(*residuals, *jax.tree.leaves(args)))
+
+    return hoisted
 
 
 @partial(jax.jit, static_argnums=0)
