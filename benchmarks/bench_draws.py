@@ -102,7 +102,7 @@ def kmeans_minsize(spec, d, key, num_iters=25, min_frac=None, floor=0.0, feats="
     hard = jnp.concatenate([hard[:, :1], hard], 1)
     hard = hard * (jnp.arange(T)[None, :] < d.lengths[:, None])[..., None]
     pairwise = hard[:, :-1, :, None] * hard[:, 1:, None, :]
-    template = spec.init_params(k_trans, d.noise_level)
+    template = spec.init_params(k_trans, d.pooled)
     opt_state = spec.transitions.init_opt(
         {k: v for k, v in template.items() if k.startswith("trans")}, k_trans)
     params, _ = spec.m_step(template, opt_state, d, hard, pairwise)
@@ -189,6 +189,9 @@ def main():
                     help="Adam steps per transition M-step (Neural num_steps)")
     ap.add_argument("--link-scale", type=float, default=None,
                     help="prior std of the link's weights (Neural weight_scale)")
+    ap.add_argument("--shrink", type=float, default=None,
+                    help="the dynamics prior's shrinkage (pseudo-observations of the pooled "
+                         "linear fit; 0: none)")
     ap.add_argument("--label", default=None)
     ap.add_argument("--json", default=None)
     ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
@@ -231,6 +234,8 @@ def main():
         if args.rel_noise is not None:
             upd["noise_scale"] = args.rel_noise * args.rel_dof * s2
             upd["noise_dof"] = args.rel_dof + 1.0
+        if args.shrink is not None:
+            upd["shrinkage"] = args.shrink
         prior = replace(prior, **upd)
         link = {k: v for k, v in (("num_steps", args.link_steps),
                                   ("weight_scale", args.link_scale)) if v is not None}

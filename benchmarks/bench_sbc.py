@@ -78,7 +78,7 @@ def one_dataset(i, args):
     truth = truth_model()
     spec = fit_spec(args.noise_dof)
     _, obs, _ = truth.sample(1000 + i, args.steps, args.seqs)
-    noise_level = float(compiled_design(spec)(spec.batch(obs), None).noise_level)
+    noise_level = float(compiled_design(spec)(spec.batch(obs), None).pooled.noise)
     t0 = time.perf_counter()
     fits = [spec.fit(obs, num_iters=100, restarts=args.restarts, seed=s, progress=False)
             for s in range(args.chains)]

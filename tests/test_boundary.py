@@ -22,10 +22,10 @@ class SharedMeanPrior(hp.GaussianRegression):
     """A hierarchical prior: every regime's weights are centred on one shared mean (an extra
     site ``{prefix}_shared_mean (D, F)``)."""
 
-    def sample(self, prefix, num_states, out_dim, in_dim, noise_level=None):
+    def sample(self, prefix, num_states, out_dim, in_dim, pooled=None):
         mean = numpyro.sample(f"{prefix}_shared_mean",
                               dist.Normal(0.0, 1.0).expand([out_dim, in_dim]).to_event(2))
-        out = super().sample(prefix, num_states, out_dim, in_dim, noise_level)
+        out = super().sample(prefix, num_states, out_dim, in_dim, pooled)
         return out | {f"{prefix}_shared_mean": mean}
 
 

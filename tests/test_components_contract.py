@@ -53,8 +53,14 @@ def _dyn_weights(U=0, L=1):
     return np.stack(W)
 
 
+def _unit(spec, noise=1e-2):
+    """Data statistics with the given noise level (no pooled fit): the prior's template."""
+    F = spec.dynamics.num_features(spec.obs_dim, spec.act_dim)
+    return hp.components.PooledFit.unit(spec.obs_dim, F, noise)
+
+
 def _truth(spec, **sites):
-    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), 1e-2).items()}
+    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), _unit(spec)).items()}
     p.update(init_weights=np.zeros((K, D, 1)), init_cov=np.tile(np.eye(D), (K, 1, 1)),
              init_probs=np.full(K, 1 / K), **sites)
     return hp.FitResult(spec=spec, params=p, history=np.zeros(1))
@@ -175,7 +181,7 @@ def test_marginal_likelihood_matches_enumeration():
     spec = hp.RARHMM(K, D, U, transitions=SourceRecurrent(),
                      dynamics=StudentTAutoRegressive(lags=L, dof=dof))
     rng = np.random.default_rng(3)
-    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), 1e-2).items()}
+    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), _unit(spec)).items()}
     p.update(dyn_weights=_dyn_weights(U, L) + 0.1 * rng.normal(size=(K, D, L * D + U + 1)),
              dyn_cov=np.stack([0.05 * np.eye(D), np.array([[0.1, 0.03], [0.03, 0.06]])]),
              init_weights=rng.normal(size=(K, D, 1)), init_cov=np.tile(np.eye(D), (K, 1, 1)),
@@ -220,7 +226,8 @@ def test_student_t_samplers_draw_heavy_tails(both_fit):
     @jax.jit
     def draw(key, post):
         return Predictive(spec.model, posterior_samples=post)(
-            key, num_sequences=12, num_steps=100, noise_level=1.0)
+            key, num_sequences=12, num_steps=100,
+            pooled=_unit(spec, 1.0))
 
     out = draw(jax.random.key(0), post)
     zg, xg = (np.swapaxes(np.asarray(out[k][0]), 0, 1) for k in ("z", "x"))
@@ -247,7 +254,7 @@ def test_student_t_em_shrugs_off_outliers_the_gaussian_does_not():
         spec = hp.ARHMM(1, 1)
         d = spec.design(spec.batch(data))
         w = d.dyn_mask[..., None].astype(float)
-        return float(spec.dynamics.m_step(w, d.dyn_X, d.obs, d.noise_level)["dyn_weights"][0, 0, 0])
+        return float(spec.dynamics.m_step(w, d.dyn_X, d.obs, d.pooled)["dyn_weights"][0, 0, 0])
 
     spec = hp.ARHMM(1, 1, dynamics=StudentTAutoRegressive(dof=4.0))
     t_clean, t_bad = (float(spec.fit(a, num_iters=30, progress=False)

@@ -2,6 +2,7 @@
 everywhere, and a clear ValueError for every bad input a new user ran into."""
 
 import contextlib
+import dataclasses
 import logging
 import subprocess
 import sys
@@ -293,7 +294,7 @@ def test_loaded_fits_are_float64(tmp_path, small_fit):
 
 
 # ---- the relative noise prior
-def test_noise_level_recovers_the_process_noise_and_bounds_collapse():
+def test_pooled_fit_recovers_the_process_noise_and_bounds_collapse():
     """The data statistic of the default dynamics prior: the pendulum's 1e-4 and the ball's
     1e-16 process noise from exploration data, through the angle wraps and the bounces."""
     for name, obs, truth, kw in [("pendulum", "joint", 1e-4, {}),
@@ -301,11 +302,14 @@ def test_noise_level_recovers_the_process_noise_and_bounds_collapse():
         data = hp.envs.random_rollouts(name, seed=0, num_rollouts=10, observation=obs, **kw)
         spec = hp.ARHMM(2, 2, 1)
         d = spec.design(spec.batch(data))
-        assert truth / 1.3 < float(d.noise_level) < truth * 1.3, (name, float(d.noise_level))
-    # a regime with no data keeps a covariance of ~ 23 noise levels / (F + 2 D + 25)
-    prior = spec.dynamics.prior
+        noise = float(d.pooled.noise)
+        assert truth / 1.3 < noise < truth * 1.3, (name, noise)
+    # a regime with no data keeps a covariance of ~ 23 noise levels / (F + 2 D + 25) and, with
+    # shrinkage, the pooled fit's weights (its prior mean)
+    prior = dataclasses.replace(spec.dynamics.prior, shrinkage=50.0)
     w = jnp.zeros(d.dyn_X.shape[:2] + (2,)).at[..., 0].set(d.dyn_mask)
-    cov = np.asarray(prior.m_step("dyn", w, d.dyn_X, d.obs, d.noise_level)["dyn_cov"])
+    out = prior.m_step("dyn", w, d.dyn_X, d.obs, d.pooled)
     F, D = d.dyn_X.shape[-1], 2
-    np.testing.assert_allclose(np.diag(cov[1]), 23 * float(d.noise_level) / (F + 2 * D + 25),
-                               rtol=1e-10)
+    np.testing.assert_allclose(np.diag(np.asarray(out["dyn_cov"][1])),
+                               23 * noise / (F + 2 * D + 25), rtol=1e-10)
+    np.testing.assert_allclose(out["dyn_weights"][1], d.pooled.weights, rtol=1e-8, atol=1e-12)

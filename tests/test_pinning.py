@@ -237,10 +237,13 @@ def _cov_from_param(theta):
     return Lc @ jnp.swapaxes(Lc, -1, -2)
 
 
-@pytest.mark.parametrize("noise", ["full", "diag"])
-def test_dynamics_m_step_is_the_exact_map(noise):
+@pytest.mark.parametrize("noise,shrinkage", [("full", 0.0), ("diag", 0.0), ("full", 4.0)])
+def test_dynamics_m_step_is_the_exact_map(noise, shrinkage):
+    """(shrinkage > 0: the prior is centred on the data's pooled fit, with a data-shaped
+    precision; ignoring either in the closed form fails the zero-gradient check.)"""
     L = 2
-    prior = GaussianRegression(weight_precision=2.5, noise_scale=0.7, noise_dof=3.5, noise=noise)
+    prior = GaussianRegression(weight_precision=2.5, noise_scale=0.7, noise_dof=3.5, noise=noise,
+                               shrinkage=shrinkage)
     spec = hp.ARHMM(K, D, U, transitions=Stationary(),
                     dynamics=hp.AutoRegressive(lags=L, prior=prior))
     rng = np.random.default_rng(3)
@@ -284,7 +287,7 @@ def test_dynamics_m_step_is_the_exact_map(noise):
 
     def log_prior(W, theta):
         sites = {"dyn_weights": W, noise_site: to_site(theta)}
-        return log_density(lambda: prior.sample("dyn", K, D, F), (), {}, sites)[0]
+        return log_density(lambda: prior.sample("dyn", K, D, F, d.pooled), (), {}, sites)[0]
 
     def objective(W, theta):
         return lik(W, theta) + log_prior(W, theta)

@@ -27,7 +27,7 @@ class SharedMean(hp.GaussianRegression):
 
     spread = 0.01
 
-    def sample_weights(self, prefix, shape, noise_tril):
+    def sample_weights(self, prefix, shape, noise_tril, pooled=None):
         K, D, F = shape
         mean = numpyro.sample(f"{prefix}_shared_mean",
                               dist.Normal(0.0, 10.0).expand([D, F]).to_event(2))
@@ -38,8 +38,8 @@ class SharedMean(hp.GaussianRegression):
 class HandWritten(hp.GaussianRegression):
     """The conjugate prior itself, but overridden: EM must take the gradient route."""
 
-    def sample_weights(self, prefix, shape, noise_tril):
-        return super().sample_weights(prefix, shape, noise_tril)
+    def sample_weights(self, prefix, shape, noise_tril, pooled=None):
+        return super().sample_weights(prefix, shape, noise_tril, pooled)
 
 
 class LaplaceLink(Recurrent):
@@ -84,11 +84,11 @@ def test_the_gradient_m_step_finds_the_closed_form_map(data):
     d = spec.design(spec.batch(data))
     w = jax.random.dirichlet(jax.random.key(1), jnp.ones(2), d.obs.shape[:2]) \
         * d.dyn_mask[..., None]
-    exact = prior._closed_form("dyn", w, d.dyn_X, d.obs, d.noise_level)
+    exact = prior._closed_form("dyn", w, d.dyn_X, d.obs, d.pooled)
     start = {"dyn_weights": exact["dyn_weights"] + 0.05, "dyn_cov": 3.0 * exact["dyn_cov"]}
-    params = {**spec.init_params(jax.random.key(0), d.noise_level), **start}
+    params = {**spec.init_params(jax.random.key(0), d.pooled), **start}
     step = jax.jit(gradient_m_step, static_argnums=(0, 1))
-    got = step(prior, "dyn", params, w, d.dyn_X, d.obs, d.noise_level, start)
+    got = step(prior, "dyn", params, w, d.dyn_X, d.obs, d.pooled, start)
     for k in exact:
         np.testing.assert_allclose(got[k], exact[k], rtol=1e-5, atol=1e-9, err_msg=k)
 
@@ -96,7 +96,8 @@ def test_the_gradient_m_step_finds_the_closed_form_map(data):
 def test_a_hierarchical_prior_shrinks_the_regimes_together_and_em_says_so(data, caplog):
     """(The conjugate prior's EM fit of these data recovers the true regime gap, 0.40, to 1 %.)"""
     spec = _spec(SharedMean(**RELATIVE))
-    init = spec.init_params(jax.random.key(0), 1e-4)
+    unit = hp.components.PooledFit.unit(2, spec.dynamics.num_features(2, 0), 1e-4)
+    init = spec.init_params(jax.random.key(0), unit)
     assert init["dyn_shared_mean"].shape == (2, 3)  # a site only the subclass has
     with caplog.at_level(logging.INFO, logger="hybrid_ppl"):
         fit = spec.fit(data, num_iters=30, progress=False)
@@ -112,7 +113,7 @@ def test_a_hierarchical_prior_shrinks_the_regimes_together_and_em_says_so(data, 
     M = np.asarray(fit.params["dyn_shared_mean"])
     moved = {**fit.params, "dyn_weights": W + 0.003}
     want = stats.norm.logpdf(W + 0.003, M, 0.01).sum() - stats.norm.logpdf(W, M, 0.01).sum()
-    got = float(spec.log_prior(moved, 1e-4) - spec.log_prior(fit.params, 1e-4))
+    got = float(spec.log_prior(moved, unit) - spec.log_prior(fit.params, unit))
     assert got == pytest.approx(want, rel=1e-9)
 
 

@@ -50,7 +50,7 @@ from .components.base import (
     TransitionsComponent,
     TransitionStats,
 )
-from .components.dynamics import noise_level
+from .components.regression import PooledFit, pooled_fit
 from .data import Batch, Standardization, as_batch, is_int, standardization
 
 
@@ -61,8 +61,9 @@ class Design(NamedTuple):
     ``(N,T)``, ``dyn_X (N,T,F)``, ``trans_in (N,T-1,D+U)`` (the *standardised* ``[x_t, u_t]``
     that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, ``input_stats`` the
     :class:`~hybrid_ppl.data.Standardization` used for ``trans_in`` (rollouts standardise their
-    own inputs with it) and ``noise_level ()`` (the data's process-noise level, which a relative
-    dynamics noise prior is scaled by; :func:`~hybrid_ppl.components.dynamics.noise_level`).
+    own inputs with it) and ``pooled`` (ONE linear fit of the dynamics pooled over the data,
+    :class:`~hybrid_ppl.components.regression.PooledFit`: the statistics a relative dynamics
+    prior is scaled by and shrunk to).
     All of it is data: a Design is a traced argument of compiled programs.
     """
 
@@ -76,7 +77,7 @@ class Design(NamedTuple):
     ctrl_mask: jax.Array
     ctrl_X: jax.Array
     input_stats: Standardization
-    noise_level: jax.Array
+    pooled: PooledFit
 
 
 class Step(NamedTuple):
@@ -158,7 +159,7 @@ class RARHMM:
             init_mask=valid & (t < L), dyn_mask=dyn_mask, dyn_X=dyn_X,
             trans_in=stats(jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)),
             ctrl_mask=ctrl_mask, ctrl_X=ctrl_X, input_stats=stats,
-            noise_level=noise_level(dyn_X, obs, dyn_mask),
+            pooled=pooled_fit(dyn_X, obs, dyn_mask),
         )
 
     # ---- the model -------------------------------------------------------------------------
@@ -166,12 +167,12 @@ class RARHMM:
     def _in_dim(self) -> int:
         return self.obs_dim + self.act_dim
 
-    def sample_params(self, noise_level=None) -> dict:
-        """All parameter sites with their priors; returns ``{site: value}``. ``noise_level``:
-        the data statistic a relative noise prior needs (``Design.noise_level``)."""
+    def sample_params(self, pooled: PooledFit | None = None) -> dict:
+        """All parameter sites with their priors; returns ``{site: value}``. ``pooled``: the
+        data statistics a relative dynamics prior needs (``Design.pooled``)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         params = {**self.initial.sample(K, D), **self.transitions.sample(K, self._in_dim),
-                  **self.dynamics.sample(K, D, U, noise_level)}
+                  **self.dynamics.sample(K, D, U, pooled)}
         if self.controls is not None:
             params.update(self.controls.sample(K, D, U))
         return params
@@ -189,7 +190,7 @@ class RARHMM:
         return self.initial.log_pi0(params), self.transitions.log_trans(params, d.trans_in), ll
 
     def model(self, obs=None, act=None, lengths=None, input_stats=None, *,
-              num_sequences=None, num_steps=None, noise_level=None):
+              num_sequences=None, num_steps=None, pooled=None):
         """The NumPyro model.
 
         With data -- ``obs (N,T,D)``, ``act (N,T,U)`` padded, ``lengths (N,)``: the parameter
@@ -205,27 +206,28 @@ class RARHMM:
         ``(z (N,T), x (N,T,D), u (N,T,U))``. ``act (N,T,U)``: the exogenous actions (required
         for an open-loop model with inputs; closed loop, its first M steps are the conditioned
         actions, default zeros). ``input_stats``: default none (identity); pass a fit's.
-        ``noise_level``: the scale of a relative dynamics noise prior
-        (:attr:`Design.noise_level`; required by the default prior, and needed to build the
-        prior even when ``Predictive`` substitutes the parameters -- any positive value then).
+        ``pooled``: the data statistics of a relative dynamics prior (:attr:`Design.pooled`
+        of the training data, or ``PooledFit.unit(D, F, noise)`` for none; required by the
+        default prior, and needed to build the prior even when ``Predictive`` substitutes the
+        parameters -- any value then).
         ``numpyro.infer.Predictive(spec.model, posterior_samples)(key, num_sequences=N,
-        num_steps=T, act=..., input_stats=fit.input_stats, noise_level=...)`` draws posterior
+        num_steps=T, act=..., input_stats=fit.input_stats, pooled=...)`` draws posterior
         predictive sequences; without ``posterior_samples``, prior predictive ones.
         """
         if obs is None:
             if lengths is not None:
                 raise ValueError("lengths: the generative model (obs=None) draws sequences of "
                                  "num_steps steps")
-            return self._generate(act, input_stats, num_sequences, num_steps, noise_level)
-        if num_sequences is not None or num_steps is not None or noise_level is not None:
-            raise ValueError("num_sequences/num_steps/noise_level: only the generative model "
+            return self._generate(act, input_stats, num_sequences, num_steps, pooled)
+        if num_sequences is not None or num_steps is not None or pooled is not None:
+            raise ValueError("num_sequences/num_steps/pooled: only the generative model "
                              "(obs=None) takes them; with data they come from the data")
         obs = jnp.asarray(obs)
         N, T = obs.shape[:2]
         act = jnp.zeros((N, T, 0)) if act is None else jnp.asarray(act)
         lengths = jnp.full((N,), T) if lengths is None else jnp.asarray(lengths)
         d = self.design(Batch(obs, act, lengths), input_stats)
-        params = self.sample_params(d.noise_level)
+        params = self.sample_params(d.pooled)
         log_pi0, log_trans, log_lik = self.potentials(params, d)
         with numpyro.plate("sequences", N):
             numpyro.factor("trajectory", _log_marginal(log_pi0, log_trans, log_lik, lengths))
@@ -277,7 +279,7 @@ class RARHMM:
         G = self.controls.features(x, window[..., :M, :])
         return self.controls.mean(params, G), self.controls.covariance(params)
 
-    def _generate(self, act, input_stats, num_sequences, num_steps, noise_level):
+    def _generate(self, act, input_stats, num_sequences, num_steps, pooled):
         """The generative branch of :meth:`model`: ``(z (N,T), x (N,T,D), u (N,T,U))``."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         for name, v in (("num_sequences", num_sequences), ("num_steps", num_steps)):
@@ -294,12 +296,12 @@ class RARHMM:
         act = jnp.asarray(act, float)
         if act.shape != (N, T, U):
             raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
-        prior = getattr(self.dynamics, "prior", None)
-        if noise_level is None and getattr(prior, "noise_scale", 0) is None:
-            prior.psi(None)  # says what is missing, before any site is drawn
+        if pooled is None and getattr(getattr(self.dynamics, "prior", None), "relative", False):
+            raise ValueError("pooled: the dynamics prior is relative to the data; pass its "
+                             "statistics (Design.pooled, or PooledFit.unit(D, F, noise))")
         stats = Standardization.identity(D + U) if input_stats is None else \
             Standardization(*(jnp.asarray(x, float) for x in input_stats))
-        params = self.sample_params(noise_level)
+        params = self.sample_params(pooled)
         L, M = self.dynamics.lags, self.controls.lags if closed else 0
         seqs = jnp.arange(N)
 
@@ -324,9 +326,9 @@ class RARHMM:
         _, out = scan(body, init, (jnp.arange(T), jnp.swapaxes(act, 0, 1)))
         return tuple(jnp.swapaxes(a, 0, 1) for a in out)
 
-    def log_prior(self, params: dict, noise_level=None):
+    def log_prior(self, params: dict, pooled: PooledFit | None = None):
         """log p(theta): the parameter sites of :meth:`model` alone."""
-        return log_density(self.sample_params, (noise_level,), {}, params)[0]
+        return log_density(self.sample_params, (pooled,), {}, params)[0]
 
     def log_joint(self, params: dict, d: Design):
         """Per-sequence ``log p(x, u | theta)`` (N,) -- the chain factor of :meth:`model`."""
@@ -358,11 +360,11 @@ class RARHMM:
                              f"{kind!r}")
         return kind
 
-    def init_params(self, key, noise_level=1.0) -> dict:
+    def init_params(self, key, pooled: PooledFit | None = None) -> dict:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         params = {**self.initial.init(K, D), **self.transitions.init(key, K, self._in_dim),
-                  **self.dynamics.init(K, D, U, noise_level)}
+                  **self.dynamics.init(K, D, U, pooled)}
         if self.controls is not None:
             params.update(self.controls.init(K, D, U))
         return params
@@ -380,7 +382,7 @@ class RARHMM:
         w_init = (smoothed * d.init_mask[..., None])[:, :L]
         new.update(self.initial.m_step(smoothed[:, 0], w_init, d.obs[:, :L], params))
         new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs,
-                                        d.noise_level, params))
+                                        d.pooled, params))
         if self.controls is not None:
             new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act,
                                             params))

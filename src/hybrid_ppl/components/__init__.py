@@ -13,7 +13,7 @@ from .base import (
 from .controls import LinearFeedback
 from .dynamics import AutoRegressive
 from .initial import InitialState
-from .regression import GaussianRegression
+from .regression import GaussianRegression, PooledFit
 from .source_recurrent import SourceRecurrent
 from .student_t import StudentTAutoRegressive
 from .transitions import Linear, Neural, Polynomial, Recurrent, Stationary, Sticky
@@ -21,6 +21,6 @@ from .transitions import Linear, Neural, Polynomial, Recurrent, Stationary, Stic
 __all__ = [
     "AutoRegressive", "ControlsComponent", "DynamicsComponent", "GaussianRegression",
     "InitialState", "InitialStateComponent", "Linear", "LinearFeedback", "Neural", "Polynomial",
-    "Recurrent", "SourceRecurrent", "Stationary", "Sticky", "StudentTAutoRegressive",
+    "PooledFit", "Recurrent", "SourceRecurrent", "Stationary", "Sticky", "StudentTAutoRegressive",
     "TransitionStats", "TransitionsComponent",
 ]

@@ -161,14 +161,14 @@ class DynamicsComponent(Protocol):
     def log_lik(self, params: Params, X, obs) -> jax.Array:
         """``X (..., F)``, ``obs (..., D)`` -> ``(..., K)`` log p(x_t | z_t = k, X_t)."""
 
-    def sample(self, num_states: int, obs_dim: int, act_dim: int, noise_level=None) -> Params:
-        """NumPyro sites (``dyn_*``) -> ``{site: value}``; ``noise_level`` the data's noise
-        level (:attr:`~hybrid_ppl.model.Design.noise_level`) for a relative prior."""
+    def sample(self, num_states: int, obs_dim: int, act_dim: int, pooled=None) -> Params:
+        """NumPyro sites (``dyn_*``) -> ``{site: value}``; ``pooled`` the data's pooled linear
+        fit (:attr:`~hybrid_ppl.model.Design.pooled`) for a prior relative to the data."""
 
-    def init(self, num_states: int, obs_dim: int, act_dim: int, noise_level=None) -> Params:
-        """Starting values of the same sites (no NumPyro)."""
+    def init(self, num_states: int, obs_dim: int, act_dim: int, pooled=None) -> Params:
+        """Starting values of the same sites (no NumPyro; ``pooled=None``: for shapes)."""
 
-    def m_step(self, weights, X, obs, noise_level=None, params: Params | None = None
+    def m_step(self, weights, X, obs, pooled=None, params: Params | None = None
                ) -> Params:
         """MAP of the block from responsibilities ``weights (N, T, K)`` (zero where a step is
         not a dynamics step) over ``X (N, T, F)``, ``obs (N, T, D)``; ``params`` the current

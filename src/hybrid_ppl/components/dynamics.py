@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpyro.distributions as dist
 
 from .base import register_site_dims
-from .regression import GaussianRegression, m_step_route
+from .regression import GaussianRegression, PooledFit, m_step_route
 
 _PREFIX = "dyn"
 register_site_dims({"dyn_weights": ("state", "obs_dim", "dyn_feature"),
@@ -28,9 +28,18 @@ register_site_dims({"dyn_weights": ("state", "obs_dim", "dyn_feature"),
 
 @dataclass(frozen=True)
 class AutoRegressive:
-    """Args: lags (>= 1); affine (include c); prior (see :class:`GaussianRegression`; the
-    default is informative but relative to the data: 23 pseudo-observations at the noise level
-    :func:`noise_level` finds, so a regime cannot collapse onto a few points)."""
+    """Args: lags (>= 1); affine (include c); prior (see :class:`GaussianRegression`). The
+    default prior is informative but relative to the data (:class:`PooledFit`, ONE trimmed
+    least-squares fit pooled over all steps): 23 pseudo-observations at the pooled fit's noise
+    level, so a regime cannot collapse onto a few points.
+
+    ``GaussianRegression(noise_scale=None, noise_dof=24.0, shrinkage=50.0)`` also shrinks every
+    regime's dynamics to the pooled fit (50 pseudo-observations), so a regime extrapolates like
+    the pooled fit where it has no data of its own. Measured over 20 data draws
+    (benchmarks/README.md): on the pendulum and cart-pole it cuts the worst-case forecast
+    error 2-3x; on the bouncing ball it pulls the rare bounce regime onto the flight dynamics
+    and ruins the forecasts. So it is off by default, and the identification study turns it
+    on for the smooth systems."""
 
     lags: int = 1
     affine: bool = True
@@ -62,13 +71,15 @@ class AutoRegressive:
         X = self.features(hist, jnp.roll(act, 1, axis=1))
         return jnp.where((jnp.arange(T) >= L)[None, :, None], X, 0.0)
 
-    def sample(self, num_states: int, obs_dim: int, act_dim: int, noise_level=None) -> dict:
+    def sample(self, num_states: int, obs_dim: int, act_dim: int,
+               pooled: PooledFit | None = None) -> dict:
         F = self.num_features(obs_dim, act_dim)
-        return self.prior.sample(_PREFIX, num_states, obs_dim, F, noise_level)
+        return self.prior.sample(_PREFIX, num_states, obs_dim, F, pooled)
 
-    def init(self, num_states: int, obs_dim: int, act_dim: int, noise_level=None) -> dict:
+    def init(self, num_states: int, obs_dim: int, act_dim: int,
+             pooled: PooledFit | None = None) -> dict:
         F = self.num_features(obs_dim, act_dim)
-        return self.prior.init(_PREFIX, num_states, obs_dim, F, noise_level)
+        return self.prior.init(_PREFIX, num_states, obs_dim, F, pooled)
 
     def mean(self, params: dict, X):
         """Per-state predicted mean: X (..., F) -> (..., K, D)."""
@@ -86,8 +97,8 @@ class AutoRegressive:
         """(..., K) log N(x_t | W_k X_t, Lambda_k)."""
         return self.prior.log_lik(params, _PREFIX, X, obs)
 
-    def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
-        return self.prior.m_step(_PREFIX, weights, X, obs, noise_level, params)
+    def m_step(self, weights, X, obs, pooled: PooledFit | None = None, params=None) -> dict:
+        return self.prior.m_step(_PREFIX, weights, X, obs, pooled, params)
 
     @property
     def m_step_route(self) -> str:
@@ -102,34 +113,3 @@ class AutoRegressive:
         B = W[..., L * D : L * D + act_dim]
         c = W[..., -1] if self.affine else jnp.zeros((K, D))
         return {"A": A, "B": B, "c": c}
-
-
-def noise_level(X, obs, mask, rounds: int = 2):
-    """Process-noise level of data, without knowing it: the smallest per-coordinate residual
-    variance of ONE least-squares fit ``x_t ~ X_t`` pooled over the valid steps, refitted
-    ``rounds`` times without the steps whose residual exceeds 3 robust SDs (1.4826 MAD) on any
-    coordinate (angle wraps, bounces, clip events). ``X (N,T,F)``, ``obs (N,T,D)``,
-    ``mask (N,T)`` -> a scalar. Jittable.
-
-    Measured (benchmarks/README.md): recovers 1e-4 on the pendulum and cart-pole and 1e-16 on
-    the bouncing ball from exploration data; the untrimmed residual would be 0.17 (pendulum
-    joint: the wraps) or 4.1 (ball: the bounces)."""
-    F, D = X.shape[-1], obs.shape[-1]
-    X, Y = X.reshape(-1, F), obs.reshape(-1, D)
-    keep = mask.reshape(-1)
-
-    def residual(keep):
-        w = keep.astype(X.dtype)[:, None]
-        A = (X * w).T @ X
-        A = A + 1e-12 * (jnp.trace(A) / F + 1.0) * jnp.eye(F)  # constant input columns
-        return Y - X @ jnp.linalg.solve(A, (X * w).T @ Y)
-
-    for _ in range(rounds):
-        r = jnp.where(keep[:, None], residual(keep), jnp.nan)
-        sd = 1.4826 * jnp.nanmedian(jnp.abs(r - jnp.nanmedian(r, 0)), 0)
-        keep = keep & jnp.all(jnp.abs(r) <= 3.0 * sd, -1)
-    r = residual(keep)
-    w = keep.astype(X.dtype)[:, None]
-    n = jnp.maximum(jnp.sum(w), 1.0)
-    var = jnp.sum(w * (r - jnp.sum(w * r, 0) / n) ** 2, 0) / n
-    return jnp.maximum(jnp.min(var), 1e-30)

@@ -6,7 +6,14 @@ with the matrix-normal / inverse-Wishart prior
 
     Sigma_k ~ IW(nu, psi I),   nu = D + noise_dof          (noise="full")
     sigma2_kd ~ InvGamma(noise_dof / 2, psi / 2)           (noise="diag")
-    W_k | Sigma_k ~ MN(0, Sigma_k, I / weight_precision)
+    W_k | Sigma_k ~ MN(M0, Sigma_k, P^-1),   P = weight_precision I + shrinkage G
+
+where ``M0 (D, F)`` and ``G (F, F)`` come from ONE least-squares fit pooled over all the data
+(:class:`PooledFit`: its weights and the mean of X X^T) when ``shrinkage > 0``, and ``M0 = 0``
+otherwise. ``shrinkage`` is a number of pseudo-observations spread like the data and explained
+by the pooled fit (a Zellner-style g-prior): a regime keeps its own dynamics where it has data
+and falls back to the pooled fit in the directions it has not seen, which is what keeps its
+forecasts sane outside its own training region.
 
 This block is shared by the initial-state Gaussian (X = [1]), the auto-regressive dynamics
 (X = [x_{t-1}, ..., x_{t-L}, u_{t-1}, 1]) and the feedback controls (X = [phi(x_t), ..., 1]).
@@ -26,7 +33,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +49,56 @@ from ..optim import lbfgs_step
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
+class PooledFit(NamedTuple):
+    """ONE least-squares fit ``y ~ X`` pooled over every regime's data: the data statistics a
+    relative prior is scaled by. ``weights (D, F)``, ``gram (F, F)`` (the mean of X X^T over the
+    data) and ``noise ()`` (its residual variance: the data's noise level). From
+    :func:`pooled_fit`; a traced argument, so one compiled program serves every dataset."""
+
+    weights: jax.Array
+    gram: jax.Array
+    noise: jax.Array
+
+    @classmethod
+    def unit(cls, out_dim: int, in_dim: int, noise=1.0) -> PooledFit:
+        """Statistics without data: zero weights, identity gram, the given noise level."""
+        return cls(jnp.zeros((out_dim, in_dim)), jnp.eye(in_dim), jnp.asarray(noise, float))
+
+
+def pooled_fit(X, y, mask, rounds: int = 2) -> PooledFit:
+    """:class:`PooledFit` of ``y (N, T, D) ~ X (N, T, F)`` over the steps where ``mask (N,
+    T)``, robust to rare jumps: refitted ``rounds`` times without the steps whose residual
+    exceeds 3 robust SDs (1.4826 MAD) on any coordinate (angle wraps, bounces, clip events).
+    ``noise`` is the smallest per-coordinate residual variance of the final fit. Jittable.
+
+    Measured (benchmarks/README.md): the noise recovers 1e-4 on the pendulum and cart-pole
+    and 1e-16 on the bouncing ball from exploration data; the untrimmed residual would be 0.17
+    (pendulum joint: the wraps) or 4.1 (ball: the bounces)."""
+    F, D = X.shape[-1], y.shape[-1]
+    X, Y = X.reshape(-1, F), y.reshape(-1, D)
+    valid = mask.reshape(-1)
+    keep = valid
+
+    def fit(keep):
+        w = keep.astype(X.dtype)[:, None]
+        A = (X * w).T @ X
+        A = A + 1e-12 * (jnp.trace(A) / F + 1.0) * jnp.eye(F)  # constant input columns
+        return jnp.linalg.solve(A, (X * w).T @ Y).T  # (D, F)
+
+    for _ in range(rounds):
+        r = jnp.where(keep[:, None], Y - X @ fit(keep).T, jnp.nan)
+        sd = 1.4826 * jnp.nanmedian(jnp.abs(r - jnp.nanmedian(r, 0)), 0)
+        keep = keep & jnp.all(jnp.abs(r) <= 3.0 * sd, -1)
+    W = fit(keep)
+    r = Y - X @ W.T
+    w = keep.astype(X.dtype)[:, None]
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    var = jnp.sum(w * (r - jnp.sum(w * r, 0) / n) ** 2, 0) / n
+    v = valid.astype(X.dtype)[:, None]
+    gram = (X * v).T @ X / jnp.maximum(jnp.sum(v), 1.0)
+    return PooledFit(W, gram, jnp.maximum(jnp.min(var), 1e-30))
+
+
 @dataclass(frozen=True)
 class GaussianRegression:
     """Prior settings of a per-state linear-Gaussian regression.
@@ -49,22 +106,28 @@ class GaussianRegression:
     Args:
         weight_precision: prior precision of the weights relative to the noise (ridge strength).
         noise_scale: psi, the prior scale of the noise covariance (psi I); ``None`` makes it
-            relative to the data: ``psi = (noise_dof - 1) * noise_level``, i.e. about
-            ``noise_dof - 1`` pseudo-observations at the noise level the data show (a data
-            statistic passed to ``sample``/``m_step``/``init``, see
-            :func:`~hybrid_ppl.components.dynamics.noise_level`).
+            relative to the data: ``psi = (noise_dof - 1) * pooled.noise``, i.e. about
+            ``noise_dof - 1`` pseudo-observations at the noise level the data show.
         noise_dof: prior degrees of freedom added to D (IW) or twice the InvGamma shape (diag).
         noise: "full" covariance or "diag"onal variances.
+        shrinkage: pseudo-observations of the pooled fit every regime's weights are shrunk to
+            (0: none, the prior mean is 0).
+
+    A relative noise prior and shrinkage need the data statistics, a :class:`PooledFit`
+    passed as ``pooled`` to ``sample``/``m_step``/``init`` (``Design.pooled``).
     """
 
     weight_precision: float = 1e-6
     noise_scale: float | None = 1e-8
     noise_dof: float = 2.0
     noise: Literal["full", "diag"] = "full"
+    shrinkage: float = 0.0
 
     def __post_init__(self):
         if self.noise not in ("full", "diag"):
             raise ValueError(f"noise: expected 'full' or 'diag', got {self.noise!r}")
+        if not (self.shrinkage >= 0 and math.isfinite(self.shrinkage)):
+            raise ValueError(f"shrinkage: expected a finite number >= 0, got {self.shrinkage}")
         for name in ("weight_precision", "noise_scale", "noise_dof"):
             value = getattr(self, name)
             if value is None and name == "noise_scale":
@@ -75,18 +138,33 @@ class GaussianRegression:
             if not (value > 0 and jnp.isfinite(value)):
                 raise ValueError(f"{name}: expected a positive finite number, got {value}")
 
-    def psi(self, noise_level=None):
-        """The prior scale of the noise: ``noise_scale``, or relative to ``noise_level``."""
+    @property
+    def relative(self) -> bool:
+        """Whether the prior needs the data statistics (:class:`PooledFit`)."""
+        return self.noise_scale is None or self.shrinkage > 0
+
+    def psi(self, pooled: PooledFit | None = None):
+        """The prior scale of the noise: ``noise_scale``, or relative to ``pooled.noise``."""
         if self.noise_scale is not None:
             return self.noise_scale
-        if noise_level is None:
-            raise ValueError("noise_level: a relative noise prior (noise_scale=None) needs the "
-                             "data's noise level")
-        return (self.noise_dof - 1.0) * noise_level
+        if pooled is None:
+            raise ValueError("pooled: a relative noise prior (noise_scale=None) needs the "
+                             "data's pooled fit (Design.pooled)")
+        return (self.noise_dof - 1.0) * pooled.noise
+
+    def weight_prior(self, pooled: PooledFit | None, out_dim: int, in_dim: int):
+        """The weights' prior mean ``M0 (D, F)`` and column precision ``P (F, F)``."""
+        P = self.weight_precision * jnp.eye(in_dim)
+        if not self.shrinkage:
+            return jnp.zeros((out_dim, in_dim)), P
+        if pooled is None:
+            raise ValueError("pooled: a prior with shrinkage > 0 needs the data's pooled fit "
+                             "(Design.pooled)")
+        return pooled.weights, P + self.shrinkage * pooled.gram
 
     # ---- NumPyro sites ------------------------------------------------------------------
     def sample(self, prefix: str, num_states: int, out_dim: int, in_dim: int,
-               noise_level=None) -> dict:
+               pooled: PooledFit | None = None) -> dict:
         """Sample sites ``{prefix}_cov`` (K, D, D) or ``{prefix}_var`` (K, D), then
         ``{prefix}_weights`` (K, D, F) by :meth:`sample_weights`. Returns the values keyed by site
         name (the sites a subclass adds, e.g. hyperparameters, are in the trace only)."""
@@ -94,7 +172,7 @@ class GaussianRegression:
         if self.noise == "full":
             cov = numpyro.sample(
                 f"{prefix}_cov",
-                dist.InverseWishart(D + self.noise_dof, self.psi(noise_level) * jnp.eye(D))
+                dist.InverseWishart(D + self.noise_dof, self.psi(pooled) * jnp.eye(D))
                 .expand([K]).to_event(1),
             )
             row_tril = jnp.linalg.cholesky(cov)
@@ -102,22 +180,25 @@ class GaussianRegression:
         else:
             var = numpyro.sample(
                 f"{prefix}_var",
-                dist.InverseGamma(self.noise_dof / 2, self.psi(noise_level) / 2)
+                dist.InverseGamma(self.noise_dof / 2, self.psi(pooled) / 2)
                 .expand([K, D]).to_event(2),
             )
             row_tril = jnp.sqrt(var)[..., None] * jnp.eye(D)
             noise = {f"{prefix}_var": var}
-        return {f"{prefix}_weights": self.sample_weights(prefix, (K, D, F), row_tril), **noise}
+        weights = self.sample_weights(prefix, (K, D, F), row_tril, pooled)
+        return {f"{prefix}_weights": weights, **noise}
 
-    def sample_weights(self, prefix: str, shape: tuple[int, int, int], noise_tril):
+    def sample_weights(self, prefix: str, shape: tuple[int, int, int], noise_tril,
+                       pooled: PooledFit | None = None):
         """The weight site ``{prefix}_weights`` of ``shape (K, D, F)`` given the Cholesky
-        factors ``noise_tril (K, D, D)`` of the noise: the conjugate ``MN(0, Sigma_k, I /
-        weight_precision)``. Override it (or :meth:`sample`) to use any other NumPyro prior;
-        EM then maximises the block by gradient steps (:attr:`conjugate`)."""
-        col_tril = jnp.eye(shape[-1]) / jnp.sqrt(self.weight_precision)
+        factors ``noise_tril (K, D, D)`` of the noise: the conjugate ``MN(M0, Sigma_k,
+        P^-1)`` (:meth:`weight_prior`). Override it (or :meth:`sample`) to use any other
+        NumPyro prior; EM then maximises the block by gradient steps (:attr:`conjugate`)."""
+        M0, P = self.weight_prior(pooled, shape[1], shape[2])
+        col_tril = jnp.linalg.cholesky(jnp.linalg.inv(P))
         return numpyro.sample(
             f"{prefix}_weights",
-            dist.MatrixNormal(jnp.zeros(shape), noise_tril, col_tril).to_event(1),
+            dist.MatrixNormal(jnp.broadcast_to(M0, shape), noise_tril, col_tril).to_event(1),
         )
 
     @property
@@ -159,37 +240,43 @@ class GaussianRegression:
     # ---- M-step ---------------------------------------------------------------------------
     gradient_steps = 50  # L-BFGS iterations of a non-conjugate block's M-step
 
-    def m_step(self, prefix: str, weights, X, y, noise_level=None, params=None) -> dict:
+    def m_step(self, prefix: str, weights, X, y, pooled: PooledFit | None = None,
+               params=None) -> dict:
         """MAP of the block's sites given responsibilities ``weights (..., K)`` over data
         ``X (..., F)``, ``y (..., D)`` (weights are zero where a step does not apply): the closed
         form when :attr:`conjugate`, otherwise :func:`gradient_m_step` from the current
         ``params`` (a monotone generalised M-step)."""
-        closed = self._closed_form(prefix, weights, X, y, noise_level)
+        closed = self._closed_form(prefix, weights, X, y, pooled)
         if self.conjugate:
             return closed
         if params is None:
             raise ValueError(f"params: the non-conjugate prior {type(self).__name__} climbs from "
                              "the current estimate")
-        return gradient_m_step(self, prefix, params, weights, X, y, noise_level, closed)
+        return gradient_m_step(self, prefix, params, weights, X, y, pooled, closed)
 
-    def _closed_form(self, prefix: str, weights, X, y, noise_level=None,
+    def _closed_form(self, prefix: str, weights, X, y, pooled: PooledFit | None = None,
                      scale_weights=None) -> dict:
         """Joint MAP of (W, Sigma) per state under the conjugate prior. ``scale_weights`` (as
         ``weights``): known precision scales of a Gaussian scale mixture (a Student-t's latent
         weights), which weight the quadratic terms but not the counts."""
         F, D = X.shape[-1], y.shape[-1]
-        psi = self.psi(noise_level)
+        psi = self.psi(pooled)
+        M0, P = self.weight_prior(pooled, D, F)
         lead = "".join(chr(ord("a") + i) for i in range(X.ndim - 1))
         n = jnp.einsum(f"{lead}k->k", weights)
         if scale_weights is not None:
             weights = weights * scale_weights
         Sxx = jnp.einsum(f"{lead}k,{lead}f,{lead}g->kfg", weights, X, X)
         Syx = jnp.einsum(f"{lead}k,{lead}d,{lead}f->kdf", weights, y, X)
-        Syy = jnp.einsum(f"{lead}k,{lead}d,{lead}e->kde", weights, y, y)
-        A = Sxx + self.weight_precision * jnp.eye(F)
-        W = jnp.swapaxes(jnp.linalg.solve(A, jnp.swapaxes(Syx, -1, -2)), -1, -2)
-        resid = Syy - jnp.einsum("kdf,kef->kde", W, Syx)  # = Syy - W A W^T at the optimum
-        resid = 0.5 * (resid + jnp.swapaxes(resid, -1, -2))
+        A, B = Sxx + P, Syx + M0 @ P
+        W = jnp.swapaxes(jnp.linalg.solve(A, jnp.swapaxes(B, -1, -2)), -1, -2)
+        # the weighted residual scatter plus the prior's, summed directly: PSD by construction
+        # and exact at any noise level (Syy + M0 P M0^T - W A W^T, its algebraic equal, loses
+        # everything to cancellation when the noise is 1e-16 of the signal, as the ball's is)
+        r = y[..., None, :] - jnp.einsum("...f,kdf->...kd", X, W)
+        dW = W - M0
+        resid = (jnp.einsum(f"{lead}k,{lead}kd,{lead}ke->kde", weights, r, r)
+                 + jnp.einsum("kdf,fg,keg->kde", dW, P, dW))
         if self.noise == "full":
             nu = D + self.noise_dof
             cov = (psi * jnp.eye(D) + resid) / (n + F + nu + D + 1)[:, None, None]
@@ -199,12 +286,14 @@ class GaussianRegression:
         return {f"{prefix}_weights": W, f"{prefix}_var": var}
 
     def init(self, prefix: str, num_states: int, out_dim: int, in_dim: int,
-             noise_level=None) -> dict:
-        """Prior-mode parameters of the conjugate prior (used before data is seen); a site only a
-        non-conjugate subclass has starts at its prior median."""
+             pooled: PooledFit | None = None) -> dict:
+        """Prior-mode parameters of the conjugate prior (``pooled=None``: unit statistics, for
+        shapes); a site only a non-conjugate subclass has starts at its prior median."""
         K, D, F = num_states, out_dim, in_dim
-        psi = self.psi(noise_level)
-        W = jnp.zeros((K, D, F))
+        if pooled is None and self.relative:  # shapes only (no data yet)
+            pooled = PooledFit.unit(D, F)
+        psi = self.psi(pooled)
+        W = jnp.broadcast_to(self.weight_prior(pooled, D, F)[0], (K, D, F))
         if self.noise == "full":
             nu = D + self.noise_dof
             cov = jnp.broadcast_to(psi * jnp.eye(D) / (F + nu + D + 1), (K, D, D))
@@ -219,12 +308,12 @@ class GaussianRegression:
         def value(site):
             return base[site["name"]] if site["name"] in base else init_to_median(site)
 
-        block = functools.partial(self.sample, prefix, K, D, F, noise_level)
+        block = functools.partial(self.sample, prefix, K, D, F, pooled)
         return _sites(handlers.substitute(handlers.seed(block, 0), substitute_fn=value), {})
 
 
 def gradient_m_step(prior: GaussianRegression, prefix: str, params: dict, weights, X, y,
-                    noise_level, start: dict) -> dict:
+                    pooled, start: dict) -> dict:
     """Generalised M-step of a regression block under any prior: ``prior.gradient_steps``
     L-BFGS iterations (optax) on ``sum weights * log_lik + log prior`` over the block's sites
     (those ``prior.sample`` creates), in NumPyro's unconstrained space (the MAP itself is of the
@@ -232,7 +321,7 @@ def gradient_m_step(prior: GaussianRegression, prefix: str, params: dict, weight
     ``params`` and ``start`` (the conjugate closed form, a good guess), and keeps the result only
     if it does not lower the objective, so EM stays monotone."""
     K, D, F = weights.shape[-1], y.shape[-1], X.shape[-1]
-    block = functools.partial(prior.sample, prefix, K, D, F, noise_level)
+    block = functools.partial(prior.sample, prefix, K, D, F, pooled)
     trace = _sites(block, params, full=True)
     to = {name: biject_to(site["fn"].support) for name, site in trace.items()}
 

@@ -85,13 +85,13 @@ class StudentTAutoRegressive(AutoRegressive):
         return (self.dof + obs.shape[-1]) / (self.dof + delta)
 
     # ---- M-step ----------------------------------------------------------------------------------
-    def _weighted_map(self, gamma, w, X, y, noise_level):
+    def _weighted_map(self, gamma, w, X, y, pooled):
         """Joint MAP of (W, Sigma) per regime under the conjugate prior for the scale mixture
         with known scale weights: quadratic terms weighted by ``gamma * w``, log-determinants by
         ``gamma`` (``w=None``: the Gaussian closed form)."""
-        return self.prior._closed_form(_PREFIX, gamma, X, y, noise_level, scale_weights=w)
+        return self.prior._closed_form(_PREFIX, gamma, X, y, pooled, scale_weights=w)
 
-    def m_step(self, weights, X, obs, noise_level=None, params=None) -> dict:
+    def m_step(self, weights, X, obs, pooled=None, params=None) -> dict:
         """Generalised M-step from responsibilities ``weights (N, T, K)``: ``inner_steps``
         reweightings of the conjugate regression from the better of ``params`` (the estimate
         the E-step used) and the Gaussian closed form; never lowers the objective."""
@@ -99,14 +99,14 @@ class StudentTAutoRegressive(AutoRegressive):
 
         def objective(sites):
             prior = log_density(
-                lambda: self.prior.sample(_PREFIX, K, D, F, noise_level), (), {}, sites)[0]
+                lambda: self.prior.sample(_PREFIX, K, D, F, pooled), (), {}, sites)[0]
             return jnp.sum(weights * self.log_lik(sites, X, obs)) + prior
 
         def better(a, fa, b, fb):  # a where it is at least as good as b (and finite)
             ok = jnp.isfinite(fa) & (fa >= fb)
             return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b), jnp.where(ok, fa, fb)
 
-        x0 = self._weighted_map(weights, None, X, obs, noise_level)
+        x0 = self._weighted_map(weights, None, X, obs, pooled)
         f0 = objective(x0)
         if params is not None:
             current = {k: params[k] for k in x0}
@@ -114,7 +114,7 @@ class StudentTAutoRegressive(AutoRegressive):
 
         def reweight(sites, _):
             w = self.scale_weights(sites, X, obs)
-            return self._weighted_map(weights, w, X, obs, noise_level), None
+            return self._weighted_map(weights, w, X, obs, pooled), None
 
         new, _ = jax.lax.scan(reweight, x0, None, length=self.inner_steps)
         return better(new, objective(new), x0, f0)[0]

@@ -16,14 +16,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from .. import envs
-from ..components import Neural
+from ..components import AutoRegressive, Neural
 from ..config import require_x64
 from ..model import ARHMM, RARHMM
 from .records import check_names, compile_seconds, load, machine, versions, write_json
@@ -46,10 +46,15 @@ class Task:
     hidden: int = 24
     gp: bool = True
     act: bool = True
+    # the (r)AR-HMM dynamics prior's shrinkage to the pooled linear fit (GaussianRegression):
+    # chosen on independent data draws (benchmarks/README.md); 0 on the ball, whose rare
+    # bounce regime it pulls onto the flight dynamics. Stored with each entry.
+    shrinkage: float = 50.0
 
 
 TASKS = {
-    "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
+    "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False,
+                 shrinkage=0.0),
     "pendulum-joint": Task("pendulum", "joint", 250),
     "pendulum-trig": Task("pendulum", "trig", 250),
     "cartpole-joint": Task("cartpole", "joint", 250),
@@ -139,13 +144,15 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
            protocol: Protocol):
     """The spec of one (model, size): an object with ``fit_many(datasets, seed)``."""
     t = TASKS[task]
+    dyn = AutoRegressive(prior=replace(AutoRegressive().prior, shrinkage=t.shrinkage))
     if model == "rarhmm":
         link = Neural((t.hidden,), num_steps=protocol.link_steps,
                       weight_scale=protocol.link_scale)
-        return EM(RARHMM(size, obs_dim, act_dim, transitions=link), protocol.em_iters,
-                  protocol.restarts)
+        return EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn),
+                  protocol.em_iters, protocol.restarts)
     if model == "arhmm":
-        return EM(ARHMM(size, obs_dim, act_dim), protocol.em_iters, protocol.restarts)
+        return EM(ARHMM(size, obs_dim, act_dim, dynamics=dyn), protocol.em_iters,
+                  protocol.restarts)
     if model in ("fnn", "rnn", "lstm"):
         from ..baselines import neural
         return {"fnn": neural.FNN, "rnn": neural.RNN, "lstm": neural.LSTM}[model](
@@ -200,6 +207,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
         ll = [float(np.sum(f.log_likelihood(tobs, tact))) / steps for f in fits]
         entry["test_loglik_per_step"] = _summary(ll, higher_is_better=True)
         entry["converged"] = [bool(f.converged) for f in fits]
+        entry["shrinkage"] = t.shrinkage
     return entry
 
 
@@ -210,6 +218,7 @@ def _protocol_dict(protocol: Protocol, task: str) -> dict:
     d.pop("ball_k")
     d.pop("clip")  # an evaluation setting, stored with each entry
     d["task"] = dataclasses.asdict(TASKS[task])
+    d["task"].pop("shrinkage")  # a model setting, stored with each (r)AR-HMM entry
     return json.loads(json.dumps(d))
 
 

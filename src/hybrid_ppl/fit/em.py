@@ -58,7 +58,7 @@ def e_step(spec: RARHMM, params: dict, d: Design):
     post = inference.smoother_batch_kernel(
         log_pi0, log_trans, log_lik, d.lengths, sum_pairwise=spec.pairwise == "summed"
     )
-    return post, jnp.sum(post.log_marginal) + spec.log_prior(params, d.noise_level)
+    return post, jnp.sum(post.log_marginal) + spec.log_prior(params, d.pooled)
 
 
 def em_step(spec: RARHMM, d: Design, tol, state: EMState) -> tuple[EMState, jax.Array]:
@@ -148,7 +148,7 @@ def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
     hard = jnp.concatenate([hard[:, :1], hard], 1)  # step 0 shares step 1's label
     hard = hard * (jnp.arange(T)[None, :] < d.lengths[:, None])[..., None]
     pairwise = hard[:, :-1, :, None] * hard[:, 1:, None, :]
-    template = spec.init_params(k_trans, d.noise_level)
+    template = spec.init_params(k_trans, d.pooled)
     opt_state = spec.transitions.init_opt(_trans(template), k_trans)
     params, _ = spec.m_step(template, opt_state, d, hard, pairwise)
     return params

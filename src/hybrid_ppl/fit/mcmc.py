@@ -173,7 +173,7 @@ def _programs(spec: RARHMM) -> _Programs:
         return (d.obs, d.act, d.lengths, d.input_stats)
 
     def median(key, d):
-        shapes = unconstrain_fn(spec.model, args(d), {}, spec.init_params(key, d.noise_level))
+        shapes = unconstrain_fn(spec.model, args(d), {}, spec.init_params(key, d.pooled))
         (u, _, _), _ = find_valid_initial_params(key, spec.model, init_strategy=init_to_median,
                                                  model_args=args(d), prototype_params=shapes)
         return u
