@@ -87,6 +87,12 @@ def test_fast_step_is_the_policy(fit, closed_loop):
         assert int(carry.regime) == regimes[1, t] and int(carry.t) == t + 1
     np.testing.assert_array_equal(np.asarray(carry.history[0]), obs[1, -1])
     np.testing.assert_array_equal(np.asarray(carry.last_action), np.asarray(u))
+    legacy = ctrl.step(carry, obs[1, 0], jax.random.key_data(key))  # a raw uint32 key
+    typed = ctrl.step(carry, obs[1, 0], key)
+    np.testing.assert_array_equal(np.asarray(legacy[1].packed), np.asarray(typed[1].packed))
+    for bad in ("not a key", jax.random.split(key)):
+        with pytest.raises(ValueError, match="key"):
+            ctrl.step(carry, obs[1, 0], bad)
     np.testing.assert_array_equal(np.exp(np.asarray(carry.log_belief)), ctrl.belief(carry))
 
 

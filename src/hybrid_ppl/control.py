@@ -221,6 +221,14 @@ class HybridController:
         if self.choice == "sample":
             if key is None:
                 raise ValueError("key: choice='sample' needs a jax random key")
+            if not (isinstance(key, jax.Array)
+                    and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)):
+                try:  # a legacy uint32 key (jax.random.PRNGKey): the same draws once wrapped
+                    key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
+                except (TypeError, ValueError) as e:
+                    raise ValueError(f"key: expected a jax random key, got {key!r}") from e
+            if key.shape != ():
+                raise ValueError(f"key: expected one jax random key, got shape {key.shape}")
             u, packed = self._step(carry.packed, x, key)
         else:
             u, packed = self._step(carry.packed, x)
