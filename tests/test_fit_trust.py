@@ -313,3 +313,6 @@ def test_pooled_fit_recovers_the_process_noise_and_bounds_collapse():
     np.testing.assert_allclose(np.diag(np.asarray(out["dyn_cov"][1])),
                                23 * noise / (F + 2 * D + 25), rtol=1e-10)
     np.testing.assert_allclose(out["dyn_weights"][1], d.pooled.weights, rtol=1e-8, atol=1e-12)
+    for bad in (-1.0, float("nan"), float("inf"), True, "5"):
+        with pytest.raises(ValueError, match="shrinkage"):
+            GaussianRegression(shrinkage=bad)

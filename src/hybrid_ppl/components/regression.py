@@ -126,7 +126,8 @@ class GaussianRegression:
     def __post_init__(self):
         if self.noise not in ("full", "diag"):
             raise ValueError(f"noise: expected 'full' or 'diag', got {self.noise!r}")
-        if not (self.shrinkage >= 0 and math.isfinite(self.shrinkage)):
+        k = self.shrinkage
+        if isinstance(k, bool) or not isinstance(k, int | float) or not (0 <= k < math.inf):
             raise ValueError(f"shrinkage: expected a finite number >= 0, got {self.shrinkage}")
         for name in ("weight_precision", "noise_scale", "noise_dof"):
             value = getattr(self, name)

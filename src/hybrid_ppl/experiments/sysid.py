@@ -46,19 +46,19 @@ class Task:
     hidden: int = 24
     gp: bool = True
     act: bool = True
-    # the (r)AR-HMM dynamics prior's shrinkage to the pooled linear fit (GaussianRegression):
-    # chosen on independent data draws (benchmarks/README.md); 0 on the ball, whose rare
-    # bounce regime it pulls onto the flight dynamics. Stored with each entry.
-    shrinkage: float = 50.0
+    # the (r)AR-HMM dynamics prior's shrinkage to the pooled linear fit (GaussianRegression),
+    # chosen on independent data draws (benchmarks/README.md): 50 in the smooth trig spaces; 0
+    # where a rare discontinuous regime (the ball's bounce, the joint space's angle wrap) would
+    # be pulled onto the pooled dynamics. Stored with each entry.
+    shrinkage: float = 0.0
 
 
 TASKS = {
-    "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False,
-                 shrinkage=0.0),
+    "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
     "pendulum-joint": Task("pendulum", "joint", 250),
-    "pendulum-trig": Task("pendulum", "trig", 250),
+    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0),
     "cartpole-joint": Task("cartpole", "joint", 250),
-    "cartpole-trig": Task("cartpole", "trig", 250),
+    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0),
 }
 
 
