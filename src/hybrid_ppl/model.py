@@ -360,6 +360,14 @@ class RARHMM:
                              f"{kind!r}")
         return kind
 
+    def unit_pooled(self) -> PooledFit:
+        """Data statistics of this spec's shapes without data (``PooledFit.unit``), for code that
+        traces the prior's shapes or supports only."""
+        L, D, U = self.dynamics.lags, self.obs_dim, self.act_dim
+        X = jax.eval_shape(self.dynamics.features, jax.ShapeDtypeStruct((L, D), jnp.float64),
+                           jax.ShapeDtypeStruct((U,), jnp.float64))
+        return PooledFit.unit(D, X.shape[-1])
+
     def init_params(self, key, pooled: PooledFit | None = None) -> dict:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim

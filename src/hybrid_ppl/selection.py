@@ -202,7 +202,7 @@ def num_free_params(spec) -> int:
 
     def trace():  # shapes only: traced abstractly, nothing is sampled or compiled
         with numpyro.handlers.trace() as tr, numpyro.handlers.seed(rng_seed=0):
-            spec.sample_params(1.0)
+            spec.sample_params(spec.unit_pooled())
         sites.extend((s["fn"].support, s["value"].shape) for s in tr.values()
                      if s["type"] == "sample")
         return 0.0

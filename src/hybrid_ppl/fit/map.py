@@ -20,7 +20,8 @@ from ..optim import lbfgs_step
 
 def site_transforms(spec: RARHMM, params: dict) -> dict:
     """``{site: transform}`` from unconstrained reals to each sample site's support."""
-    tr = handlers.trace(handlers.substitute(spec.sample_params, data=params)).get_trace(1.0)
+    tr = handlers.trace(handlers.substitute(spec.sample_params, data=params)).get_trace(
+        spec.unit_pooled())
     return {k: biject_to(s["fn"].support) for k, s in tr.items() if s["type"] == "sample"}
 
 
