@@ -230,6 +230,8 @@ def main(argv=None):
     p.add_argument("--label-check", action="store_true",
                    help="instead of DAgger: compare the labels along round 0's learner "
                         "rollouts with converged plans (label_check)")
+    p.add_argument("--check-every", type=int, default=15)
+    p.add_argument("--check-until", type=int, default=225)
     a = p.parse_args(argv)
     protocol = dataclasses.replace(distill.FULL, families=(a.family,), dagger_rounds=a.rounds,
                                    dagger_rollouts=a.rollouts)
@@ -240,8 +242,9 @@ def main(argv=None):
     for seed in a.demo_seeds:
         t0 = time.perf_counter()
         if a.label_check:
-            record[f"label_check_seed_{seed}"] = label_check(seed, a.family, protocol,
-                                                             a.demos_dir)
+            record[f"label_check_seed_{seed}"] = label_check(
+                seed, a.family, protocol, a.demos_dir, every=a.check_every,
+                until=a.check_until)
             write_json(a.out, record)
             continue
         run_draw(seed, a.family, protocol, a.demos_dir, record, a.out)

@@ -73,7 +73,9 @@ class Protocol:
     # best-objective hybrid controller (seeds dagger_seed + round, the same reset and noise),
     # labelled with the expert's actions at the visited states (``<expert>.label``), are added
     # to the demonstrations and every seed is refitted on the aggregate. Measured on cart-pole
-    # with the iLQR expert it lowers success (results/distill/dagger.md)
+    # with the iLQR expert it lowered success both with the old expert (1-step AR family) and
+    # with the current re-plan-every-step one (polynomial family, redrawn demonstrations):
+    # results/distill/dagger.md
     dagger_rounds: int = 0
     dagger_rollouts: int = 10
     dagger_seed: int = 1000
