@@ -36,10 +36,10 @@ class AutoRegressive:
     ``GaussianRegression(noise_scale=None, noise_dof=24.0, shrinkage=50.0)`` also shrinks every
     regime's dynamics to the pooled fit (50 pseudo-observations), so a regime extrapolates like
     the pooled fit where it has no data of its own. Measured over 20 data draws
-    (benchmarks/README.md): on the pendulum and cart-pole it cuts the worst-case forecast
-    error 2-3x; on the bouncing ball it pulls the rare bounce regime onto the flight dynamics
-    and ruins the forecasts. So it is off by default, and the identification study turns it
-    on for the smooth systems."""
+    (benchmarks/README.md): in the pendulum's and cart-pole's trig spaces it cuts the
+    worst-case forecast error 2-4x; a rare discontinuous regime (the ball's bounce, the angle
+    wrap of a joint space) it pulls onto the pooled dynamics, which ruins those forecasts. So
+    it is off by default, and the identification study turns it on for the trig tasks."""
 
     lags: int = 1
     affine: bool = True
