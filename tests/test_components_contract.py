@@ -53,14 +53,9 @@ def _dyn_weights(U=0, L=1):
     return np.stack(W)
 
 
-def _unit(spec, noise=1e-2):
-    """Data statistics with the given noise level (no pooled fit): the prior's template."""
-    F = spec.dynamics.num_features(spec.obs_dim, spec.act_dim)
-    return hp.components.PooledFit.unit(spec.obs_dim, F, noise)
-
-
 def _truth(spec, **sites):
-    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), _unit(spec)).items()}
+    template = spec.init_params(jax.random.key(0), spec.unit_pooled(1e-2))
+    p = {k: np.asarray(v) for k, v in template.items()}
     p.update(init_weights=np.zeros((K, D, 1)), init_cov=np.tile(np.eye(D), (K, 1, 1)),
              init_probs=np.full(K, 1 / K), **sites)
     return hp.FitResult(spec=spec, params=p, history=np.zeros(1))
@@ -181,7 +176,8 @@ def test_marginal_likelihood_matches_enumeration():
     spec = hp.RARHMM(K, D, U, transitions=SourceRecurrent(),
                      dynamics=StudentTAutoRegressive(lags=L, dof=dof))
     rng = np.random.default_rng(3)
-    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), _unit(spec)).items()}
+    template = spec.init_params(jax.random.key(0), spec.unit_pooled(1e-2))
+    p = {k: np.asarray(v) for k, v in template.items()}
     p.update(dyn_weights=_dyn_weights(U, L) + 0.1 * rng.normal(size=(K, D, L * D + U + 1)),
              dyn_cov=np.stack([0.05 * np.eye(D), np.array([[0.1, 0.03], [0.03, 0.06]])]),
              init_weights=rng.normal(size=(K, D, 1)), init_cov=np.tile(np.eye(D), (K, 1, 1)),
@@ -227,7 +223,7 @@ def test_student_t_samplers_draw_heavy_tails(both_fit):
     def draw(key, post):
         return Predictive(spec.model, posterior_samples=post)(
             key, num_sequences=12, num_steps=100,
-            pooled=_unit(spec, 1.0))
+            pooled=spec.unit_pooled())
 
     out = draw(jax.random.key(0), post)
     zg, xg = (np.swapaxes(np.asarray(out[k][0]), 0, 1) for k in ("z", "x"))

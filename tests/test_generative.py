@@ -35,11 +35,6 @@ from hybrid_ppl.fit.result import _potentials
 NOISE = 1e-2  # the relative dynamics prior's scale: any value when the parameters are given
 
 
-def _pooled(spec):
-    """Data statistics for the relative dynamics prior (any value when parameters are given)."""
-    F = spec.dynamics.num_features(spec.obs_dim, spec.act_dim)
-    return hp.components.PooledFit.unit(spec.obs_dim, F, NOISE)
-
 SPECS = {
     "open-loop": hp.RARHMM(3, 2, 1, transitions=Linear(), dynamics=hp.AutoRegressive(lags=2)),
     "closed-loop": hp.RARHMM(2, 2, 1, transitions=Linear(), controls=LinearFeedback(lags=1)),
@@ -104,7 +99,7 @@ def _predictive(fit, N, T, act, seed=0):
     def draw(key, post, act):
         return Predictive(fit.spec.model, posterior_samples=post)(
             key, num_sequences=N, num_steps=T, act=act, input_stats=fit.input_stats,
-            pooled=_pooled(fit.spec))
+            pooled=fit.spec.unit_pooled(NOISE))
 
     out = draw(jax.random.key(seed), post, jnp.asarray(act))
     u = out["u"][0] if "u" in out else jnp.swapaxes(jnp.asarray(act), 0, 1)
@@ -176,7 +171,7 @@ def _site_log_probs(spec, params, z, x, u, act, input_stats):
     model = handlers.condition(handlers.substitute(spec.model, params), data)
     tr = handlers.trace(handlers.seed(model, 0)).get_trace(
         num_sequences=z.shape[0], num_steps=z.shape[1], act=act, input_stats=input_stats,
-        pooled=_pooled(spec))
+        pooled=spec.unit_pooled(NOISE))
     assert all(tr[k]["is_observed"] for k in data)
     return sum(tr[k]["fn"].log_prob(tr[k]["value"]).sum(0) for k in data)
 
@@ -239,8 +234,9 @@ def test_prior_predictive_and_bad_arguments():
     given = {k: jnp.broadcast_to(v, (S,) + v.shape) for k, v in _params(spec).items()
              if k in ("init_probs", "init_cov", "dyn_cov")}
     act = jnp.zeros((N, T, 1))
+    pooled = spec.unit_pooled(NOISE)
     out = jax.jit(lambda key: Predictive(spec.model, posterior_samples=given)(
-        key, num_sequences=N, num_steps=T, act=act, pooled=_pooled(spec)))(jax.random.key(0))
+        key, num_sequences=N, num_steps=T, act=act, pooled=pooled))(jax.random.key(0))
     assert out["z"].shape == (S, T, N) and out["x"].shape == (S, T, N, 2)
     assert {"init_weights", "dyn_weights", "trans_logits", "trans_weights"} <= set(out)
     assert not set(given) & set(out)
@@ -249,7 +245,6 @@ def test_prior_predictive_and_bad_arguments():
     assert np.all((np.asarray(out["z"]) >= 0) & (np.asarray(out["z"]) < 3))
     model = SPECS["open-loop"].model
     seeded = handlers.seed(model, 0)
-    pooled = _pooled(SPECS["open-loop"])
     with pytest.raises(ValueError, match="num_steps"):
         seeded(num_sequences=2, act=np.zeros((2, 5, 1)), pooled=pooled)
     with pytest.raises(ValueError, match="act: an open-loop model"):

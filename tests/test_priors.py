@@ -96,7 +96,7 @@ def test_the_gradient_m_step_finds_the_closed_form_map(data):
 def test_a_hierarchical_prior_shrinks_the_regimes_together_and_em_says_so(data, caplog):
     """(The conjugate prior's EM fit of these data recovers the true regime gap, 0.40, to 1 %.)"""
     spec = _spec(SharedMean(**RELATIVE))
-    unit = hp.components.PooledFit.unit(2, spec.dynamics.num_features(2, 0), 1e-4)
+    unit = spec.unit_pooled(1e-4)
     init = spec.init_params(jax.random.key(0), unit)
     assert init["dyn_shared_mean"].shape == (2, 3)  # a site only the subclass has
     with caplog.at_level(logging.INFO, logger="hybrid_ppl"):

@@ -207,7 +207,7 @@ class RARHMM:
         for an open-loop model with inputs; closed loop, its first M steps are the conditioned
         actions, default zeros). ``input_stats``: default none (identity); pass a fit's.
         ``pooled``: the data statistics of a relative dynamics prior (:attr:`Design.pooled`
-        of the training data, or ``PooledFit.unit(D, F, noise)`` for none; required by the
+        of the training data, or ``spec.unit_pooled(noise)`` for none; required by the
         default prior, and needed to build the prior even when ``Predictive`` substitutes the
         parameters -- any value then).
         ``numpyro.infer.Predictive(spec.model, posterior_samples)(key, num_sequences=N,
@@ -298,7 +298,7 @@ class RARHMM:
             raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
         if pooled is None and getattr(getattr(self.dynamics, "prior", None), "relative", False):
             raise ValueError("pooled: the dynamics prior is relative to the data; pass its "
-                             "statistics (Design.pooled, or PooledFit.unit(D, F, noise))")
+                             "statistics (Design.pooled, or spec.unit_pooled(noise))")
         stats = Standardization.identity(D + U) if input_stats is None else \
             Standardization(*(jnp.asarray(x, float) for x in input_stats))
         params = self.sample_params(pooled)
@@ -360,13 +360,14 @@ class RARHMM:
                              f"{kind!r}")
         return kind
 
-    def unit_pooled(self) -> PooledFit:
-        """Data statistics of this spec's shapes without data (``PooledFit.unit``), for code that
+    def unit_pooled(self, noise=1.0) -> PooledFit:
+        """Data statistics of this spec's shapes without data (``PooledFit.unit``: zero pooled
+        weights, identity gram, noise level ``noise``): for a prior predictive, or for code that
         traces the prior's shapes or supports only."""
         L, D, U = self.dynamics.lags, self.obs_dim, self.act_dim
         X = jax.eval_shape(self.dynamics.features, jax.ShapeDtypeStruct((L, D), jnp.float64),
                            jax.ShapeDtypeStruct((U,), jnp.float64))
-        return PooledFit.unit(D, X.shape[-1])
+        return PooledFit.unit(D, X.shape[-1], noise)
 
     def init_params(self, key, pooled: PooledFit | None = None) -> dict:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
