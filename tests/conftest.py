@@ -6,6 +6,25 @@ import hybrid_ppl
 hybrid_ppl.enable_x64()
 
 
+def pytest_collection_modifyitems(config, items):
+    """Work units for pytest-xdist (``-n 2 --dist loadgroup``, set in pyproject.toml).
+
+    One unit per test module, so a worker compiles a module's programs once and builds its
+    module-scoped fixtures once; the modules that use the session fixture ``three_regimes``
+    form one unit, so its NUTS run is not repeated on both workers; each notebook is a unit of
+    its own. The notebooks, the longest units (40-100 s each), are handed out first, so that
+    none is left running alone at the end. A serial run (``-n 0``) only sees the reordering,
+    which keeps every module together.
+    """
+    shared = {item.path.name for item in items if "three_regimes" in item.fixturenames}
+    for item in items:
+        name = item.path.name
+        group = ("three_regimes" if name in shared
+                 else item.nodeid if name == "test_notebooks.py" else name)
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda item: item.path.name != "test_notebooks.py")  # stable
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
     """Drop every compiled XLA program after each test module. One process compiling the whole
