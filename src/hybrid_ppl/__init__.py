@@ -18,7 +18,8 @@ from hybrid_ppl.components import (  # noqa: E402
     Stationary,
     StudentTAutoRegressive,
 )
-from hybrid_ppl.fit import FitResult, fit_em, fit_em_many, fit_map, fit_nuts  # noqa: E402
+from hybrid_ppl.fit import (  # noqa: E402
+    Ensemble, FitResult, fit_em, fit_em_many, fit_ensemble, fit_map, fit_nuts)
 from hybrid_ppl.fit.mcmc import SamplerWarning  # noqa: E402
 from hybrid_ppl.fit.relabel import permute_params, relabel_draws, relabel_posterior  # noqa: E402
 from hybrid_ppl.control import HybridController  # noqa: E402
@@ -34,12 +35,13 @@ controls = components.controls
 
 __version__ = "0.1.0"
 __all__ = [
-    "ARHMM", "AutoRegressive", "Comparison", "FitResult", "GaussianRegression",
+    "ARHMM", "AutoRegressive", "Comparison", "Ensemble", "FitResult", "GaussianRegression",
     "HybridController", "InitialState",
     "LinearFeedback", "RARHMM", "Recurrent", "SamplerWarning", "SourceRecurrent", "Stationary",
     "StudentTAutoRegressive", "compare_models",
     "components", "controls", "coverage", "dynamics",
-    "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_map",
+    "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_ensemble",
+    "fit_map",
     "fit_nuts", "forecast_bands", "forecast_draws", "inference", "permute_params",
     "plot_comparison", "predictive", "relabel_draws",
     "relabel_posterior", "require_x64", "selection", "transitions",

@@ -10,6 +10,7 @@ from ..config import require_x64
 from ..data import Standardization, is_int
 from ..model import RARHMM, compiled_design
 from .em import _kmeans, check_m_steps, kmeans_init, run_em, run_em_many
+from .ensemble import Ensemble, fit_ensemble
 from .map import run_map
 from .mcmc import SamplerWarning, fit_nuts
 from .relabel import permute_params, relabel_draws, relabel_posterior
@@ -133,6 +134,7 @@ def fit_map(spec: RARHMM, obs, act=None, *, num_steps: int = 500, seed: int = 0,
                      input_stats=d.input_stats)
 
 
-__all__ = ["FitResult", "SamplerWarning", "fit_em", "fit_em_many", "fit_map", "fit_nuts",
+__all__ = ["Ensemble", "FitResult", "SamplerWarning", "fit_em", "fit_em_many", "fit_ensemble",
+           "fit_map", "fit_nuts",
            "init_params_of", "kmeans_init", "permute_params", "relabel_draws",
            "relabel_posterior", "run_em", "run_em_many", "run_map"]

@@ -1,0 +1,87 @@
+"""An equal-weight ensemble of fits, e.g. EM from several k-means seeds.
+
+EM finds one mode of a multimodal posterior, and which one depends on the initialisation: on
+the pendulum, fits from four seeds of the same data forecast 2-4x apart at h = 25, with no
+relation to their training objectives (benchmarks/README.md). Keeping all of them, and
+forecasting with their mean, is the posterior-predictive mean under an equal mixture of the
+modes found:
+
+    p(x | data) ~ (1 / M) sum_m p(x | theta_m),    forecast = (1 / M) sum_m forecast_m
+
+It has M times the parameters of one fit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import logsumexp
+
+from .. import forecast as _forecast
+from ..data import is_int
+from ..model import RARHMM
+from .result import FitResult
+
+
+@dataclass(frozen=True)
+class Ensemble:
+    """``members``: fits of models with the same observation, action and lag dimensions."""
+
+    members: tuple[FitResult, ...]
+
+    def __post_init__(self):
+        members = tuple(self.members) if isinstance(self.members, list | tuple) else ()
+        if not members or not all(isinstance(m, FitResult) for m in members):
+            raise ValueError("members: expected a non-empty list of FitResults, got "
+                             f"{self.members!r:.80}")
+        key = {(m.spec.obs_dim, m.spec.act_dim, m.spec.dynamics.lags) for m in members}
+        if len(key) > 1:
+            raise ValueError("members: every fit must have the same (obs_dim, act_dim, lags), "
+                             f"got {sorted(key)}")
+        object.__setattr__(self, "members", members)
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    @property
+    def num_params(self) -> int:
+        return sum(m.num_params for m in self.members)
+
+    def log_likelihood(self, obs, act=None, lengths=None):
+        """Per-sequence log-likelihood of the mixture, ``log (1/M) sum_m p(x, u | theta_m)``:
+        (N,)."""
+        ll = np.stack([m.log_likelihood(obs, act, lengths) for m in self.members])
+        return logsumexp(ll, axis=0) - np.log(len(self.members))
+
+    def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
+                 clip: float | None = 1.0):
+        """(N, T, H, D): the mean of the members' :meth:`FitResult.forecast`."""
+        return np.mean([m.forecast(obs, act, horizon, mode, lengths, clip)
+                        for m in self.members], axis=0)
+
+    def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
+             clip: float | None = 1.0):
+        """Protocol NMSE of the mean forecast, averaged over sequences: ``{h: value}``."""
+        horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
+        if not horizons or not all(is_int(h, 1) for h in horizons):
+            raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
+        horizons = [int(h) for h in horizons]
+        first = self.members[0]
+        d = first._design(obs, act, lengths)
+        pred = self.forecast(obs, act, max(horizons), mode, lengths, clip)
+        per_seq = _forecast.nmse(d.obs, pred, np.asarray(d.lengths), horizons,
+                                 first.spec.dynamics.lags - 1)
+        return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
+
+
+def fit_ensemble(spec: RARHMM, obs, act=None, *, members: int = 4, seed: int = 0,
+                 **fit_kwargs) -> Ensemble:
+    """Fit ``spec`` once per seed ``seed, ..., seed + members - 1`` (one start each; any other
+    :meth:`RARHMM.fit` argument passes through) and keep every fit."""
+    if not is_int(members, 1):
+        raise ValueError(f"members: expected an integer >= 1, got {members!r}")
+    if "restarts" in fit_kwargs:
+        raise ValueError("restarts: an ensemble keeps every start; use members")
+    return Ensemble(tuple(spec.fit(obs, act, seed=seed + m, **fit_kwargs)
+                          for m in range(members)))
