@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import inference
+from .data import is_int
 from .model import RARHMM, Design
 
 
@@ -81,6 +82,20 @@ def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "
     t = jnp.arange(T)[:, None]
     ok = (t >= L - 1) & (t + 1 + jnp.arange(H)[None, :] <= d.lengths[:, None, None] - 1)
     return jnp.where(ok[..., None], pred, jnp.nan)
+
+
+def check_horizons(horizons) -> list[int]:
+    """``horizons`` as a list of positive ints, or a ValueError naming it."""
+    horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
+    if not horizons or not all(is_int(h, 1) for h in horizons):
+        raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
+    return [int(h) for h in horizons]
+
+
+def mean_nmse(obs, pred, lengths, horizons, first_start: int) -> dict:
+    """:func:`nmse` averaged over sequences: ``{h: value}``."""
+    per_seq = nmse(obs, pred, np.asarray(lengths), horizons, first_start)
+    return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
 
 
 def nmse(obs, pred, lengths, horizons, first_start: int):

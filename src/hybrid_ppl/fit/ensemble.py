@@ -63,16 +63,11 @@ class Ensemble:
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0):
         """Protocol NMSE of the mean forecast, averaged over sequences: ``{h: value}``."""
-        horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
-        if not horizons or not all(is_int(h, 1) for h in horizons):
-            raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
-        horizons = [int(h) for h in horizons]
+        horizons = _forecast.check_horizons(horizons)
         first = self.members[0]
         d = first._design(obs, act, lengths)
         pred = self.forecast(obs, act, max(horizons), mode, lengths, clip)
-        per_seq = _forecast.nmse(d.obs, pred, np.asarray(d.lengths), horizons,
-                                 first.spec.dynamics.lags - 1)
-        return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
+        return _forecast.mean_nmse(d.obs, pred, d.lengths, horizons, first.spec.dynamics.lags - 1)
 
 
 def fit_ensemble(spec: RARHMM, obs, act=None, *, members: int = 4, seed: int = 0,

@@ -144,15 +144,10 @@ class FitResult:
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0):
         """Protocol NMSE averaged over sequences: ``{h: value}`` (``clip`` as :meth:`forecast`)."""
-        horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
-        if not horizons or not all(is_int(h, 1) for h in horizons):
-            raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
-        horizons = [int(h) for h in horizons]
+        horizons = _forecast.check_horizons(horizons)
         d = self._design(obs, act, lengths)
         pred = self._forecast(d, max(horizons), mode, clip)
-        per_seq = _forecast.nmse(d.obs, pred, np.asarray(d.lengths), horizons,
-                                 self.spec.dynamics.lags - 1)
-        return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))
+        return _forecast.mean_nmse(d.obs, pred, d.lengths, horizons, self.spec.dynamics.lags - 1)
 
     # ---- generation ------------------------------------------------------------------------
     def sample(self, seed: int, num_steps: int, num_sequences: int = 1, act=None):
