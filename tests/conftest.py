@@ -1,7 +1,15 @@
-import jax
-import pytest
+import os
 
-import hybrid_ppl
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Two workers share two cores: one XLA thread each. With XLA's default thread pool, the
+    # suite on 2 workers took 42 min of CPU for 30 min of wall time (serially: 22 and 21).
+    os.environ["XLA_FLAGS"] = " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"]).strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import hybrid_ppl  # noqa: E402
 
 hybrid_ppl.enable_x64()
 
@@ -12,8 +20,10 @@ def pytest_collection_modifyitems(config, items):
     One unit per test module, so a worker compiles a module's programs once and builds its
     module-scoped fixtures once; the modules that use the session fixture ``three_regimes``
     form one unit, so its NUTS run is not repeated on both workers; each notebook is a unit of
-    its own. The notebooks, the longest units (40-100 s each), are handed out first, so that
-    none is left running alone at the end. A serial run (``-n 0``) only sees the reordering,
+    its own. The longest units are handed out first, in this order (``--no-loadscope-reorder``
+    keeps it; xdist would otherwise start with the units of most tests, which put the
+    notebooks, one test each but 40-100 s, last): the notebooks, then the ``three_regimes``
+    modules, then the rest in file order. A serial run (``-n 0``) only sees the reordering,
     which keeps every module together.
     """
     shared = {item.path.name for item in items if "three_regimes" in item.fixturenames}
@@ -22,7 +32,8 @@ def pytest_collection_modifyitems(config, items):
         group = ("three_regimes" if name in shared
                  else item.nodeid if name == "test_notebooks.py" else name)
         item.add_marker(pytest.mark.xdist_group(group))
-    items.sort(key=lambda item: item.path.name != "test_notebooks.py")  # stable
+    items.sort(key=lambda item: (item.path.name != "test_notebooks.py",
+                                 item.path.name not in shared))  # stable
 
 
 @pytest.fixture(autouse=True, scope="module")
