@@ -69,8 +69,7 @@ def main():
     ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
     args = ap.parse_args()
     if args.cache:
-        jax.config.update("jax_compilation_cache_dir", args.cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        hp.enable_compilation_cache(args.cache)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"jax {jax.__version__}")
     results = {}

@@ -50,8 +50,7 @@ def test_one_member_is_the_fit_and_the_likelihood_is_the_mixtures(two_fits):
     assert one.nmse(obs, act, horizons=[2]) == a.nmse(obs, act, horizons=[2])
     la, lb = a.log_likelihood(obs, act), b.log_likelihood(obs, act)
     np.testing.assert_allclose(one.log_likelihood(obs, act), la)
-    np.testing.assert_allclose(ens.log_likelihood(obs, act),
-                               np.log((np.exp(la - la) + np.exp(lb - la)) / 2) + la)
+    np.testing.assert_allclose(ens.log_likelihood(obs, act), np.logaddexp(la, lb) - np.log(2))
     assert ens.num_params == a.num_params + b.num_params and len(ens) == 2
 
 

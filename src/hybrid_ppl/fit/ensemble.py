@@ -64,10 +64,10 @@ class Ensemble:
              clip: float | None = 1.0):
         """Protocol NMSE of the mean forecast, averaged over sequences: ``{h: value}``."""
         horizons = _forecast.check_horizons(horizons)
-        first = self.members[0]
-        d = first._design(obs, act, lengths)
+        spec = self.members[0].spec
+        b = spec.batch(obs, act, lengths)  # the targets; each member builds its own design
         pred = self.forecast(obs, act, max(horizons), mode, lengths, clip)
-        return _forecast.mean_nmse(d.obs, pred, d.lengths, horizons, first.spec.dynamics.lags - 1)
+        return _forecast.mean_nmse(b.obs, pred, b.lengths, horizons, spec.dynamics.lags - 1)
 
 
 def fit_ensemble(spec: RARHMM, obs, act=None, *, members: int = 4, seed: int = 0,
