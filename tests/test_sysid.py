@@ -5,25 +5,26 @@ import json
 import numpy as np
 import pytest
 
+import hybrid_ppl as hp
 from hybrid_ppl import cli
 from hybrid_ppl.experiments import figures, sysid
 
 TINY = sysid.Protocol(num_pool=4, num_per_split=2, num_splits=2, num_test=2, em_iters=3,
-                      grids={"rarhmm": (2,), "arhmm": (2,)})
+                      members=2, grids={"rarhmm": (2,), "arhmm": (2,), "ensemble": (2,)})
 TASK = "pendulum-trig"
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("sysid")
-    return out, sysid.run([TASK], ["arhmm", "rarhmm"], TINY, out, progress=False)
+    return out, sysid.run([TASK], ["arhmm", "rarhmm", "ensemble"], TINY, out, progress=False)
 
 
 def test_files_and_numbers(study):
     out, results = study
     stored = json.loads((out / f"{TASK}.json").read_text())
     assert stored == json.loads(json.dumps(results[TASK]))
-    assert set(stored["entries"]) == {"arhmm/2", "rarhmm/2"}
+    assert set(stored["entries"]) == {"arhmm/2", "rarhmm/2", "ensemble/2"}
     hs = [str(h) for h in sysid.TASKS[TASK].horizons]
     for e in stored["entries"].values():
         assert list(e["test"]) == hs and list(e["test100"]) == hs
@@ -34,9 +35,11 @@ def test_files_and_numbers(study):
         assert e["fit_seconds"] > 0 and e["fit_compile_seconds"] >= 0
     # AR-HMM, K=2, D=3, U=1: 2 x (3 x 5 weights + 6 covariance entries) + 2 x 2 transitions
     assert stored["entries"]["arhmm/2"]["num_params"] == 46
+    ens, one = stored["entries"]["ensemble/2"], stored["entries"]["rarhmm/2"]
+    assert ens["members"] == 2 and ens["num_params"] == 2 * one["num_params"]
     csv = (out / f"{TASK}.csv").read_text().splitlines()
     assert csv[0].startswith("task,model,size")
-    assert len(csv) == 1 + 2 * 2 * len(hs)  # entries x (test, test100) x horizons
+    assert len(csv) == 1 + 3 * 2 * len(hs)  # entries x (test, test100) x horizons
 
 
 def test_the_study_is_the_library_fit(study):
@@ -52,19 +55,57 @@ def test_the_study_is_the_library_fit(study):
     assert e["25"]["values"][1] == pytest.approx(direct[25], rel=1e-6)
 
 
+def test_the_ensemble_is_the_library_ensemble(study):
+    """The ensemble entry is hp.fit_ensemble on one split: seeds 0 and 1, their mean forecast;
+    its first member is the rarhmm entry's fit."""
+    _, results = study
+    pool, test, idx = sysid.task_data(TASK, TINY)
+    spec = sysid.family("ensemble", 2, TASK, 3, 1, TINY).em.spec
+    ens = hp.fit_ensemble(spec, pool.obs[idx[0]], pool.act[idx[0]], members=TINY.members,
+                          seed=TINY.fit_seed, num_iters=TINY.em_iters, progress=False)
+    direct = ens.nmse(test.obs, test.act, horizons=[1, 25], clip=TINY.clip)
+    first = ens.members[0].nmse(test.obs, test.act, horizons=[25], clip=TINY.clip)
+    entries = results[TASK]["entries"]
+    assert entries["ensemble/2"]["test"]["25"]["values"][0] == pytest.approx(direct[25], rel=1e-6)
+    assert entries["ensemble/2"]["test"]["1"]["values"][0] == pytest.approx(direct[1], rel=1e-6)
+    assert entries["rarhmm/2"]["test"]["25"]["values"][0] == pytest.approx(first[25], rel=1e-6)
+    assert direct[25] != pytest.approx(first[25], rel=1e-6)  # the second member counts
+
+
 def test_resume_after_interruption_gives_the_same_file(study):
     out, results = study
     path = out / f"{TASK}.json"
     full = json.loads(path.read_text())
     cut = json.loads(path.read_text())
-    del cut["entries"]["rarhmm/2"]  # as if interrupted before the last entry finished
+    del cut["entries"]["rarhmm/2"], cut["entries"]["ensemble/2"]  # interrupted after one entry
     path.write_text(json.dumps(cut))
-    again = sysid.run([TASK], ["arhmm", "rarhmm"], TINY, out, progress=False)[TASK]
+    again = sysid.run([TASK], ["arhmm", "rarhmm", "ensemble"], TINY, out, progress=False)[TASK]
     assert again["entries"]["arhmm/2"] == full["entries"]["arhmm/2"]  # kept, not refitted
-    new, old = again["entries"]["rarhmm/2"], full["entries"]["rarhmm/2"]
-    for k in ("test", "test100"):
-        assert new[k] == old[k]
+    for key in ("rarhmm/2", "ensemble/2"):
+        new, old = again["entries"][key], full["entries"][key]
+        for k in ("test", "test100"):
+            assert new[k] == old[k]
     assert list(again["entries"]) == list(full["entries"])
+
+
+def test_a_new_family_joins_a_stored_study(study):
+    """A study stored before a family (or size) existed takes it without --fresh, and an entry
+    stored with another ensemble size is recomputed; the other entries are kept."""
+    out, _ = study
+    path = out / f"{TASK}.json"
+    full = json.loads(path.read_text())
+    old = json.loads(path.read_text())
+    del old["protocol"]["grids"]["ensemble"]
+    old["entries"]["ensemble/2"].update(members=5, fit_seconds=-1.0)
+    old["entries"]["rarhmm/2"]["fit_seconds"] = -1.0
+    path.write_text(json.dumps(old))
+    again = sysid.run([TASK], ["rarhmm", "ensemble"], TINY, out, progress=False)[TASK]
+    new = again["entries"]["ensemble/2"]
+    assert new["members"] == 2 and new["fit_seconds"] > 0
+    assert new["test"] == full["entries"]["ensemble/2"]["test"]
+    assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # kept
+    assert again["protocol"]["grids"] == full["protocol"]["grids"]
+    path.write_text(json.dumps(full))
 
 
 def test_redo_recomputes_only_the_selected_entries(study):
@@ -90,6 +131,9 @@ def test_figures_and_table(study):
     assert all(p.stat().st_size > 1000 for p in written if p.suffix == ".png")
     md = (out / "table.md").read_text()
     assert "| rAR-HMM (2) |" in md and "| AR-HMM (2) | 46 (130) |" in md
+    paper_rarhmm = figures.paper()["nmse"][TASK]["rAR-HMM"]["25"]
+    row = next(line for line in md.splitlines() if line.startswith("| rAR-HMM ensemble (2) |"))
+    assert row.endswith(f"| {paper_rarhmm:.2g} |")  # set against the paper's rAR-HMM
     assert "100-step test rollouts" in md
 
 

@@ -16,8 +16,9 @@ import numpy as np
 
 from . import sysid
 
-ORDER = ("rAR-HMM", "AR-HMM", "FNN", "RNN", "LSTM", "GP")
-COLORS = dict(zip(ORDER, ("C3", "C0", "C2", "C1", "C4", "C5"), strict=True))
+ORDER = ("rAR-HMM", "rAR-HMM ensemble", "AR-HMM", "FNN", "RNN", "LSTM", "GP")
+COLORS = dict(zip(ORDER, ("C3", "C6", "C0", "C2", "C1", "C4", "C5"), strict=True))
+PAPER = {"rAR-HMM ensemble": "rAR-HMM"}  # the paper's row an extension is compared against
 FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
 
 
@@ -93,7 +94,8 @@ def _fmt(x) -> str:
 def table(results: dict) -> str:
     """Markdown: per task and family (best size) the mean NMSE over the splits at the paper's
     table horizons, ours (worst split in parentheses) vs the paper's, parameter counts, and the
-    rAR-HMM on the 100-step test rollouts of the authors' code."""
+    rAR-HMM on the 100-step test rollouts of the authors' code. The ensemble, not in the paper,
+    is set against the paper's rAR-HMM."""
     ref = paper()
     lines = []
     for task, result in results.items():
@@ -108,12 +110,13 @@ def table(results: dict) -> str:
             if model not in best:
                 continue
             e = best[model]
-            p = ref["parameters"].get(model, {}).get(task, {})
+            p = ref["parameters"].get(PAPER.get(model, model), {}).get(task, {})
             cells = []
             for h in hs:
                 s = e["test"].get(h)
                 ours = "—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})"
-                cells += [ours, _fmt(ref["nmse"].get(task, {}).get(model, {}).get(h))]
+                paper_row = ref["nmse"].get(task, {}).get(PAPER.get(model, model), {})
+                cells += [ours, _fmt(paper_row.get(h))]
             lines.append(f"| {_label(e)} | {e['num_params']} "
                          f"({p.get('total', '—')}) | " + " | ".join(cells) + " |")
         short = sysid.best(result, "test100").get("rAR-HMM")

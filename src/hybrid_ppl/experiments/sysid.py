@@ -28,9 +28,9 @@ from ..config import require_x64
 from ..model import ARHMM, RARHMM
 from .records import check_names, compile_seconds, load, machine, versions, write_json
 
-MODELS = ("rarhmm", "arhmm", "fnn", "rnn", "lstm", "gp")
-LABELS = {"rarhmm": "rAR-HMM", "arhmm": "AR-HMM", "fnn": "FNN", "rnn": "RNN", "lstm": "LSTM",
-          "gp": "GP"}
+MODELS = ("rarhmm", "ensemble", "arhmm", "fnn", "rnn", "lstm", "gp")
+LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "arhmm": "AR-HMM", "fnn": "FNN",
+          "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
 LONG = (1, 5, 10, 15, 20, 25)
 
 
@@ -71,7 +71,10 @@ class Protocol:
     independent data draws, ``benchmarks/README.md``); ``clip``: every model's forecast states
     stay in the training range widened by this fraction of it
     (:meth:`hybrid_ppl.FitResult.forecast`; recorded per entry, as entries from before it
-    existed were scored unclipped)."""
+    existed were scored unclipped); ``members``: fits per split of the ``ensemble`` family, the
+    rAR-HMM from seeds ``fit_seed, ..., fit_seed + members - 1`` forecasting with their mean
+    (:class:`hybrid_ppl.Ensemble`; stored with each entry, and its first member is the
+    ``rarhmm`` entry's fit)."""
 
     num_pool: int = 25
     num_per_split: int = 10
@@ -86,22 +89,25 @@ class Protocol:
     split_seed: int = 0
     fit_seed: int = 0
     grids: dict = field(default_factory=lambda: {
-        "rarhmm": (3, 5, 7, 9), "arhmm": (3, 5, 7, 9), "fnn": (16, 32, 64, 128, 256, 512),
-        "rnn": (16, 32, 64, 128, 256), "lstm": (16, 32, 64, 128), "gp": (0,)})
+        "rarhmm": (3, 5, 7, 9), "ensemble": (5, 9), "arhmm": (3, 5, 7, 9),
+        "fnn": (16, 32, 64, 128, 256, 512), "rnn": (16, 32, 64, 128, 256),
+        "lstm": (16, 32, 64, 128), "gp": (0,)})
     ball_k: tuple[int, ...] = (2,)
     link_steps: int = 100
     link_scale: float = 10.0
     clip: float | None = 1.0
+    members: int = 4
 
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
-        if model in ("rarhmm", "arhmm") and task == "ball":
+        if model in ("rarhmm", "ensemble", "arhmm") and task == "ball":
             return tuple(self.ball_k)
         return tuple(self.grids.get(model, ()))
 
 
 FULL = Protocol()
-QUICK = Protocol(num_splits=3, em_iters=50, grids={
-    "rarhmm": (5,), "arhmm": (5,), "fnn": (32,), "rnn": (32,), "lstm": (32,), "gp": (0,)})
+QUICK = Protocol(num_splits=3, em_iters=50, members=2, grids={
+    "rarhmm": (5,), "ensemble": (5,), "arhmm": (5,), "fnn": (32,), "rnn": (32,), "lstm": (32,),
+    "gp": (0,)})
 
 
 # ---- data ----------------------------------------------------------------------------------
@@ -140,16 +146,32 @@ class EM:
                            restarts=self.restarts, seed=seed, progress=False)
 
 
+@dataclass(frozen=True)
+class EnsembleEM:
+    """``members`` seeds of an :class:`EM` family per split, kept together: ``fit_many`` gives
+    one :class:`hybrid_ppl.Ensemble` per dataset (seeds ``seed, ..., seed + members - 1``, each
+    run over all splits as one compiled program)."""
+
+    em: EM
+    members: int
+
+    def fit_many(self, datasets, seed: int = 0):
+        from ..fit import Ensemble
+        runs = [self.em.fit_many(datasets, seed=seed + m) for m in range(self.members)]
+        return [Ensemble(fits) for fits in zip(*runs, strict=True)]
+
+
 def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
            protocol: Protocol):
     """The spec of one (model, size): an object with ``fit_many(datasets, seed)``."""
     t = TASKS[task]
     dyn = AutoRegressive(prior=replace(AutoRegressive().prior, shrinkage=t.shrinkage))
-    if model == "rarhmm":
+    if model in ("rarhmm", "ensemble"):
         link = Neural((t.hidden,), num_steps=protocol.link_steps,
                       weight_scale=protocol.link_scale)
-        return EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn),
-                  protocol.em_iters, protocol.restarts)
+        em = EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn),
+                protocol.em_iters, protocol.restarts)
+        return em if model == "rarhmm" else EnsembleEM(em, protocol.members)
     if model == "arhmm":
         return EM(ARHMM(size, obs_dim, act_dim, dynamics=dyn), protocol.em_iters,
                   protocol.restarts)
@@ -186,7 +208,8 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
         n = protocol.short_test_steps
         evals["test100"] = (tobs[:, :n], tact[:, :n])
     scores, eval_s = {k: [] for k in evals}, []
-    clip = {"clip": protocol.clip} if isinstance(spec, EM) else {}  # the baselines' is in spec
+    hmm = isinstance(spec, EM | EnsembleEM)
+    clip = {"clip": protocol.clip} if hmm else {}  # the baselines' is in spec
     with compile_seconds() as c_eval:
         for f in fits:
             t1 = time.perf_counter()
@@ -202,21 +225,26 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     }
     for k, rows in scores.items():
         entry[k] = {str(h): _summary([r[h] for r in rows]) for h in t.horizons}
-    if isinstance(spec, EM):
+    if hmm:
         steps = tobs.shape[0] * tobs.shape[1]
         ll = [float(np.sum(f.log_likelihood(tobs, tact))) / steps for f in fits]
         entry["test_loglik_per_step"] = _summary(ll, higher_is_better=True)
         entry["converged"] = [bool(f.converged) for f in fits]
         entry["shrinkage"] = t.shrinkage
+    if isinstance(spec, EnsembleEM):
+        entry["members"] = spec.members
     return entry
 
 
 # ---- storage ---------------------------------------------------------------------------------
 def _protocol_dict(protocol: Protocol, task: str) -> dict:
+    """What every entry's numbers depend on, plus the size grids (which only say which entries
+    exist: a rerun with a new family or size adds entries to a stored study)."""
     d = dataclasses.asdict(protocol)
     d["grids"] = {m: list(protocol.sizes(m, task)) for m in MODELS}
     d.pop("ball_k")
     d.pop("clip")  # an evaluation setting, stored with each entry
+    d.pop("members")  # the ensemble's, stored with each of its entries
     d["task"] = dataclasses.asdict(TASKS[task])
     d["task"].pop("shrinkage")  # a model setting, stored with each (r)AR-HMM entry
     return json.loads(json.dumps(d))
@@ -251,9 +279,12 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
         proto = _protocol_dict(protocol, t)
         if path.exists() and not fresh:
             old = load(path)
-            if old["protocol"] != proto:
+            if _without_grids(old["protocol"]) != _without_grids(proto):
                 raise ValueError(f"out: {path} holds a study with another protocol; pass "
                                  "fresh=True (--fresh) to overwrite it or choose another out")
+            grids = old["protocol"]["grids"]
+            for m, sizes in proto["grids"].items():
+                grids[m] = sorted(set(grids.get(m, [])) | set(sizes))
             results[t] = old
         else:
             results[t] = {"task": t, "protocol": proto, "machine": machine(),
@@ -265,7 +296,8 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     data = {}
     for t, m, s in units:
         key = f"{m}/{s}"
-        if key in results[t]["entries"] and not redo:
+        stored = results[t]["entries"].get(key)
+        if stored is not None and not redo and stored.get("members") in (None, protocol.members):
             if bar is not None:
                 bar.update(protocol.num_splits)
             continue
@@ -274,7 +306,8 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
         if t not in data:
             # one task's data and compiled programs at a time: a process holding every task's
             # programs can exhaust the kernel's memory-map limit (LLVM "Cannot allocate memory")
-            jax.clear_caches()
+            if data:
+                jax.clear_caches()
             data = {t: task_data(t, protocol)}
         results[t]["entries"][key] = run_entry(t, m, s, protocol, data[t])
         _write(out / f"{t}.json", results[t])
@@ -283,6 +316,10 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     if bar is not None:
         bar.close()
     return results
+
+
+def _without_grids(protocol: dict) -> dict:
+    return {k: v for k, v in protocol.items() if k != "grids"}
 
 
 def best(result: dict, test: str = "test") -> dict:

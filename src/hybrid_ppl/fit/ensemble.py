@@ -48,6 +48,11 @@ class Ensemble:
     def num_params(self) -> int:
         return sum(m.num_params for m in self.members)
 
+    @property
+    def converged(self) -> bool:
+        """Whether every member's fit converged."""
+        return all(m.converged for m in self.members)
+
     def log_likelihood(self, obs, act=None, lengths=None):
         """Per-sequence log-likelihood of the mixture, ``log (1/M) sum_m p(x, u | theta_m)``:
         (N,)."""
