@@ -297,7 +297,9 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     for t, m, s in units:
         key = f"{m}/{s}"
         stored = results[t]["entries"].get(key)
-        if stored is not None and not redo and stored.get("members") in (None, protocol.members):
+        # stored, and (an ensemble's) with the protocol's number of members
+        done = stored is not None and stored.get("members", protocol.members) == protocol.members
+        if done and not redo:
             if bar is not None:
                 bar.update(protocol.num_splits)
             continue
