@@ -159,6 +159,20 @@ def stats(rows, key, higher_better=False):
     return med, float(np.mean(v)), worst, ratio
 
 
+def parse(ap):
+    """The draws benchmarks' common start: adds ``--json`` (write the results there) and
+    ``--cache`` (the persistent compilation cache, on by default), parses, turns the cache on and
+    prints the machine. Returns the arguments."""
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
+    args = ap.parse_args()
+    if args.cache:
+        hp.enable_compilation_cache(args.cache)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"jax {jax.__version__}, hybrid_ppl from {os.path.dirname(hp.__file__)}")
+    return args
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--settings", nargs="+", default=["pend-trig-5"],
@@ -192,12 +206,11 @@ def main():
     ap.add_argument("--shrink", type=float, default=None,
                     help="the dynamics prior's shrinkage (pseudo-observations of the pooled "
                          "linear fit; 0: none)")
+    ap.add_argument("--degree", type=int, default=1,
+                    help="dynamics polynomial in [x, u] of this degree "
+                    "(hp.PolynomialAutoRegressive; 1: the linear AutoRegressive)")
     ap.add_argument("--label", default=None)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
-    args = ap.parse_args()
-    if args.cache:
-        hp.enable_compilation_cache(args.cache)
+    args = parse(ap)
     if args.init_min_frac is not None or args.init_floor or args.init_feats != "xud":
         import functools
 
@@ -206,8 +219,6 @@ def main():
                                            floor=args.init_floor, feats=args.init_feats)
     names = list(SETTINGS)[:6] if args.settings == ["all"] else args.settings
     label = args.label or "defaults"
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__}, hybrid_ppl from {os.path.dirname(hp.__file__)}")
     print(f"config: {label}  {vars(args)}")
     results = {}
     for name in names:
@@ -239,7 +250,9 @@ def main():
         link = {k: v for k, v in (("num_steps", args.link_steps),
                                   ("weight_scale", args.link_scale)) if v is not None}
         spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **link),
-                         dynamics=hp.AutoRegressive(lags=1, prior=prior))
+                         dynamics=hp.AutoRegressive(lags=1, prior=prior) if args.degree == 1
+                         else hp.PolynomialAutoRegressive(lags=1, prior=prior,
+                                                          degree=args.degree))
         t_data = time.perf_counter() - t0
         per_restart = []  # [r][i] -> dict
         t1 = time.perf_counter()

@@ -16,18 +16,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
-import jax
 import numpy as np
 
 import hybrid_ppl as hp
 from hybrid_ppl.experiments import sysid
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import SETTINGS, draws  # noqa: E402
+from bench_draws import SETTINGS, draws, parse  # noqa: E402
 
 hp.enable_x64()
 TASK = {("pendulum", "trig"): "pendulum-trig", ("pendulum", "joint"): "pendulum-joint",
@@ -52,13 +50,7 @@ def main():
                                                       "pend-joint-5"])
     ap.add_argument("--models", nargs="+", default=["fnn:128", "fnn:512", "gp:0"],
                     help="MODEL:SIZE of the study's families, e.g. fnn:128 gp:0")
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
-    args = ap.parse_args()
-    if args.cache:
-        hp.enable_compilation_cache(args.cache)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__}")
+    args = parse(ap)
     print("| setting (draws' data) | model | median | mean | worst (w/m) | fit s |\n"
           "|---|---|---|---|---|---|")
     out = {}

@@ -21,19 +21,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
 
-import jax
 import numpy as np
 
 import hybrid_ppl as hp
 from hybrid_ppl.experiments import figures, sysid
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import SETTINGS, draws  # noqa: E402
+from bench_draws import SETTINGS, draws, parse  # noqa: E402
 
 hp.enable_x64()
 
@@ -81,14 +79,9 @@ def main():
     ap.add_argument("--study", nargs="*", default=[], help="TASK:K, e.g. pendulum-trig:9")
     ap.add_argument("--members", type=int, default=4)
     ap.add_argument("--shrink", type=float, default=0.0)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
-    args = ap.parse_args()
-    if args.cache:
-        hp.enable_compilation_cache(args.cache)
+    args = parse(ap)
     M = args.members
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__}; M = {M}")
+    print(f"M = {M} members")
     out = {}
     for name in args.settings:
         t0 = time.perf_counter()

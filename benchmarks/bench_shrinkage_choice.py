@@ -22,18 +22,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
 
-import jax
 import numpy as np
 
 import hybrid_ppl as hp
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import SETTINGS, draws  # noqa: E402
+from bench_draws import SETTINGS, draws, parse  # noqa: E402
 
 hp.enable_x64()
 GRID = np.array([1.0, 3.0, 10.0, 30.0, 50.0, 100.0, 300.0, 1000.0])
@@ -65,13 +63,7 @@ def main():
     ap.add_argument("--draws", type=int, default=20)
     ap.add_argument("--kappa", type=float, default=50.0)
     ap.add_argument("--threshold", type=float, nargs="+", default=[1.0, 3.0])
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--cache", default="/tmp/jax_cache_bench_draws")
-    args = ap.parse_args()
-    if args.cache:
-        hp.enable_compilation_cache(args.cache)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__}")
+    args = parse(ap)
     results = {}
     for name in args.settings:
         t0 = time.perf_counter()

@@ -13,6 +13,7 @@ from hybrid_ppl.components import (  # noqa: E402
     GaussianRegression,
     InitialState,
     LinearFeedback,
+    PolynomialAutoRegressive,
     Recurrent,
     SourceRecurrent,
     Stationary,
@@ -37,7 +38,8 @@ __version__ = "0.1.0"
 __all__ = [
     "ARHMM", "AutoRegressive", "Comparison", "Ensemble", "FitResult", "GaussianRegression",
     "HybridController", "InitialState",
-    "LinearFeedback", "RARHMM", "Recurrent", "SamplerWarning", "SourceRecurrent", "Stationary",
+    "LinearFeedback", "PolynomialAutoRegressive", "RARHMM", "Recurrent", "SamplerWarning",
+    "SourceRecurrent", "Stationary",
     "StudentTAutoRegressive", "compare_models",
     "components", "controls", "coverage", "dynamics",
     "enable_compilation_cache", "enable_x64", "envs", "fit_em", "fit_em_many", "fit_ensemble",

@@ -11,7 +11,7 @@ from .base import (
     TransitionStats,
 )
 from .controls import LinearFeedback
-from .dynamics import AutoRegressive
+from .dynamics import AutoRegressive, PolynomialAutoRegressive
 from .initial import InitialState
 from .regression import GaussianRegression, PooledFit
 from .source_recurrent import SourceRecurrent
@@ -21,6 +21,6 @@ from .transitions import Linear, Neural, Polynomial, Recurrent, Stationary, Stic
 __all__ = [
     "AutoRegressive", "ControlsComponent", "DynamicsComponent", "GaussianRegression",
     "InitialState", "InitialStateComponent", "Linear", "LinearFeedback", "Neural", "Polynomial",
-    "PooledFit", "Recurrent", "SourceRecurrent", "Stationary", "Sticky", "StudentTAutoRegressive",
-    "TransitionStats", "TransitionsComponent",
+    "PolynomialAutoRegressive", "PooledFit", "Recurrent", "SourceRecurrent", "Stationary",
+    "Sticky", "StudentTAutoRegressive", "TransitionStats", "TransitionsComponent",
 ]

@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpyro.distributions as dist
 
+from ..data import is_int
 from .base import register_site_dims
+from .features import monomials, num_monomials
 from .regression import GaussianRegression, PooledFit, m_step_route
 
 _PREFIX = "dyn"
@@ -113,3 +115,48 @@ class AutoRegressive:
         B = W[..., L * D : L * D + act_dim]
         c = W[..., -1] if self.affine else jnp.zeros((K, D))
         return {"A": A, "B": B, "c": c}
+
+
+@dataclass(frozen=True)
+class PolynomialAutoRegressive(AutoRegressive):
+    """Auto-regressive dynamics that are polynomial, not linear, in ``v = [x_{t-1}, ...,
+    x_{t-L}, u_{t-1}]``: per regime ``x_t = W_z [monomials(v, degree), 1] + noise``. The
+    regression is still linear in ``W``, so EM keeps its closed-form M-step, the priors and the
+    shrinkage.
+
+    Args (besides those of :class:`AutoRegressive`): degree (>= 1; 1 is
+    :class:`AutoRegressive`). The monomials are of the raw (unstandardised) values, degree 1
+    first, so the first ``L D + U`` weights are the linear blocks ``A, B``.
+
+    Why: in trig coordinates ``[cos q, sin q, qdot]`` one Euler step of a pendulum is
+    ``cos q' = cos q cos(dt qdot') - sin q sin(dt qdot')``, nearly bilinear in ``(cos q, sin q)``
+    and ``qdot``. Piecewise-linear regimes can only approximate that product, while degree 2
+    represents it; the regimes are left to what is genuinely switched (saturation, clipping,
+    contact)."""
+
+    degree: int = 2
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not is_int(self.degree, 1):
+            raise ValueError(f"degree: expected an integer >= 1, got {self.degree!r}")
+
+    def num_features(self, obs_dim: int, act_dim: int) -> int:
+        return num_monomials(self.lags * obs_dim + act_dim, self.degree) + int(self.affine)
+
+    def features(self, history, u):
+        """``[monomials([x_{t-1}, ..., x_{t-L}, u], degree), 1]``: (..., L, D), (..., U) ->
+        (..., F)."""
+        v = jnp.concatenate([history.reshape(history.shape[:-2] + (-1,)), u], -1)
+        parts = [monomials(v, self.degree)]
+        if self.affine:
+            parts.append(jnp.ones(u.shape[:-1] + (1,)))
+        return jnp.concatenate(parts, -1)
+
+    def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
+        """The linear blocks ``A, B, c`` of :meth:`AutoRegressive.matrices` and ``N (K, D,
+        M)``, the weights of the monomials of degree >= 2 (in :func:`monomials` order)."""
+        out = super().matrices(params, obs_dim, act_dim)
+        P = self.lags * obs_dim + act_dim
+        end = params["dyn_weights"].shape[-1] - int(self.affine)
+        return out | {"N": params["dyn_weights"][..., P:end]}
