@@ -55,6 +55,15 @@ def test_the_study_is_the_library_fit(study):
     assert e["25"]["values"][1] == pytest.approx(direct[25], rel=1e-6)
 
 
+def test_the_quadratic_family_is_the_rarhmm_with_quadratic_regimes():
+    quad = sysid.family("quadratic", 3, TASK, 3, 1, TINY).spec
+    lin = sysid.family("rarhmm", 3, TASK, 3, 1, TINY).spec
+    assert isinstance(quad.dynamics, hp.PolynomialAutoRegressive) and quad.dynamics.degree == 2
+    assert quad.dynamics.prior == lin.dynamics.prior  # the task's shrinkage, the same link
+    assert quad.dynamics.prior.shrinkage == sysid.TASKS[TASK].shrinkage
+    assert quad.transitions == lin.transitions and quad.num_states == 3
+
+
 def test_the_ensemble_is_the_library_ensemble(study):
     """The ensemble entry is hp.fit_ensemble on one split: seeds 0 and 1, their mean forecast;
     its first member is the rarhmm entry's fit."""

@@ -16,9 +16,11 @@ import numpy as np
 
 from . import sysid
 
-ORDER = ("rAR-HMM", "rAR-HMM ensemble", "AR-HMM", "FNN", "RNN", "LSTM", "GP")
-COLORS = dict(zip(ORDER, ("C3", "C6", "C0", "C2", "C1", "C4", "C5"), strict=True))
-PAPER = {"rAR-HMM ensemble": "rAR-HMM"}  # the paper's row an extension is compared against
+ORDER = ("rAR-HMM", "rAR-HMM ensemble", "quadratic rAR-HMM", "AR-HMM", "FNN", "RNN", "LSTM",
+         "GP")
+COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C0", "C2", "C1", "C4", "C5"), strict=True))
+# the paper's row each extension is compared against
+PAPER = {"rAR-HMM ensemble": "rAR-HMM", "quadratic rAR-HMM": "rAR-HMM"}
 FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
 
 
@@ -94,8 +96,8 @@ def _fmt(x) -> str:
 def table(results: dict) -> str:
     """Markdown: per task and family (best size) the mean NMSE over the splits at the paper's
     table horizons, ours (worst split in parentheses) vs the paper's, parameter counts, and the
-    rAR-HMM on the 100-step test rollouts of the authors' code. The ensemble, not in the paper,
-    is set against the paper's rAR-HMM."""
+    rAR-HMM on the 100-step test rollouts of the authors' code. The extensions (ensemble,
+    quadratic regimes), not in the paper, are set against the paper's rAR-HMM."""
     ref = paper()
     lines = []
     for task, result in results.items():

@@ -23,14 +23,15 @@ import jax
 import numpy as np
 
 from .. import envs
-from ..components import AutoRegressive, Neural
+from ..components import AutoRegressive, Neural, PolynomialAutoRegressive
 from ..config import require_x64
 from ..model import ARHMM, RARHMM
 from .records import check_names, compile_seconds, load, machine, versions, write_json
 
-MODELS = ("rarhmm", "ensemble", "arhmm", "fnn", "rnn", "lstm", "gp")
-LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "arhmm": "AR-HMM", "fnn": "FNN",
-          "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
+MODELS = ("rarhmm", "ensemble", "quadratic", "arhmm", "fnn", "rnn", "lstm", "gp")
+LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "quadratic": "quadratic rAR-HMM",
+          "arhmm": "AR-HMM", "fnn": "FNN", "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
+HMMS = ("rarhmm", "ensemble", "quadratic", "arhmm")
 LONG = (1, 5, 10, 15, 20, 25)
 
 
@@ -89,7 +90,7 @@ class Protocol:
     split_seed: int = 0
     fit_seed: int = 0
     grids: dict = field(default_factory=lambda: {
-        "rarhmm": (3, 5, 7, 9), "ensemble": (5, 9), "arhmm": (3, 5, 7, 9),
+        "rarhmm": (3, 5, 7, 9), "ensemble": (5, 9), "quadratic": (3, 5), "arhmm": (3, 5, 7, 9),
         "fnn": (16, 32, 64, 128, 256, 512), "rnn": (16, 32, 64, 128, 256),
         "lstm": (16, 32, 64, 128), "gp": (0,)})
     ball_k: tuple[int, ...] = (2,)
@@ -99,15 +100,15 @@ class Protocol:
     members: int = 4
 
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
-        if model in ("rarhmm", "ensemble", "arhmm") and task == "ball":
+        if model in HMMS and task == "ball":
             return tuple(self.ball_k)
         return tuple(self.grids.get(model, ()))
 
 
 FULL = Protocol()
 QUICK = Protocol(num_splits=3, em_iters=50, members=2, grids={
-    "rarhmm": (5,), "ensemble": (5,), "arhmm": (5,), "fnn": (32,), "rnn": (32,), "lstm": (32,),
-    "gp": (0,)})
+    "rarhmm": (5,), "ensemble": (5,), "quadratic": (5,), "arhmm": (5,), "fnn": (32,),
+    "rnn": (32,), "lstm": (32,), "gp": (0,)})
 
 
 # ---- data ----------------------------------------------------------------------------------
@@ -165,13 +166,16 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
            protocol: Protocol):
     """The spec of one (model, size): an object with ``fit_many(datasets, seed)``."""
     t = TASKS[task]
-    dyn = AutoRegressive(prior=replace(AutoRegressive().prior, shrinkage=t.shrinkage))
-    if model in ("rarhmm", "ensemble"):
+    prior = replace(AutoRegressive().prior, shrinkage=t.shrinkage)
+    dyn = AutoRegressive(prior=prior)
+    if model in ("rarhmm", "ensemble", "quadratic"):
+        if model == "quadratic":  # regimes quadratic in [x, u] (beyond the paper)
+            dyn = PolynomialAutoRegressive(prior=prior, degree=2)
         link = Neural((t.hidden,), num_steps=protocol.link_steps,
                       weight_scale=protocol.link_scale)
         em = EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn),
                 protocol.em_iters, protocol.restarts)
-        return em if model == "rarhmm" else EnsembleEM(em, protocol.members)
+        return EnsembleEM(em, protocol.members) if model == "ensemble" else em
     if model == "arhmm":
         return EM(ARHMM(size, obs_dim, act_dim, dynamics=dyn), protocol.em_iters,
                   protocol.restarts)
