@@ -90,8 +90,8 @@ class Protocol:
     split_seed: int = 0
     fit_seed: int = 0
     grids: dict = field(default_factory=lambda: {
-        "rarhmm": (3, 5, 7, 9), "ensemble": (5, 9), "quadratic": (3, 5), "arhmm": (3, 5, 7, 9),
-        "fnn": (16, 32, 64, 128, 256, 512), "rnn": (16, 32, 64, 128, 256),
+        "rarhmm": (3, 5, 7, 9), "ensemble": (5, 9), "quadratic": (3, 5, 7, 9),
+        "arhmm": (3, 5, 7, 9), "fnn": (16, 32, 64, 128, 256, 512), "rnn": (16, 32, 64, 128, 256),
         "lstm": (16, 32, 64, 128), "gp": (0,)})
     ball_k: tuple[int, ...] = (2,)
     link_steps: int = 100
