@@ -28,8 +28,6 @@ sys.path.insert(0, os.path.dirname(__file__))
 from bench_draws import SETTINGS, draws, parse  # noqa: E402
 
 hp.enable_x64()
-TASK = {("pendulum", "trig"): "pendulum-trig", ("pendulum", "joint"): "pendulum-joint",
-        ("cartpole", "trig"): "cartpole-trig", ("cartpole", "joint"): "cartpole-joint"}
 
 
 def run(name, model, size):
@@ -37,7 +35,7 @@ def run(name, model, size):
     H = horizons[-1]
     data = draws(env, observation, T, 20)
     D, U = data[0][0].shape[-1], data[0][1].shape[-1]
-    spec = sysid.family(model, size, TASK[env, observation], D, U, sysid.FULL)
+    spec = sysid.family(model, size, f"{env}-{observation}", D, U, sysid.FULL)
     t0 = time.perf_counter()
     fits = spec.fit_many([(o, a) for o, a, _, _ in data], seed=0)
     fit_s = time.perf_counter() - t0

@@ -16,8 +16,7 @@ import numpy as np
 
 from . import sysid
 
-ORDER = ("rAR-HMM", "rAR-HMM ensemble", "quadratic rAR-HMM", "AR-HMM", "FNN", "RNN", "LSTM",
-         "GP")
+ORDER = tuple(sysid.LABELS[m] for m in sysid.MODELS)
 COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C0", "C2", "C1", "C4", "C5"), strict=True))
 # the paper's row each extension is compared against
 PAPER = {"rAR-HMM ensemble": "rAR-HMM", "quadratic rAR-HMM": "rAR-HMM"}
