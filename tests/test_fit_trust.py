@@ -71,6 +71,17 @@ def test_refit_on_new_data_of_the_same_shape_compiles_nothing():
     assert len(fit.history) <= 18
 
 
+def test_a_fit_of_several_chunks_compiles_the_em_iterations_once():
+    """The EM state after a chunk of iterations has the input types of the first chunk's: a fit
+    compiles its EM program (jit(run)) once however many chunks it runs. (A weak-typed initial
+    objective made the second chunk a new input type, compiling the program twice per fit.)"""
+    spec = hp.ARHMM(2, 2, 1)  # not compiled by any other test of this module
+    with count_compiles() as n:
+        fit = spec.fit(*_toy(seed=5), num_iters=25, tol=0.0, progress=False)  # three chunks
+    assert len(fit.history) == 26
+    assert n["programs"].count("jit(run)") == 1
+
+
 def test_many_datasets_compile_once_not_per_dataset():
     """The splits of a study share one compiled program: the EM program is compiled once for
     all of them, the programs compiled do not depend on the number of datasets, and a new set of

@@ -56,7 +56,13 @@ def test_notebook_runs(path, kernel_dir, tmp_path):
                        kernel_spec_manager=KernelSpecManager(kernel_dirs=[str(kernel_dir)]))
     client = NotebookClient(nb, km=km, timeout=600, kernel_name=KERNEL,
                             resources={"metadata": {"path": str(tmp_path)}})
-    client.execute(cwd=str(tmp_path))  # raises CellExecutionError on the first failing cell
+    try:
+        client.execute(cwd=str(tmp_path))  # raises CellExecutionError on the first failing cell
+    finally:
+        # nbclient shuts down only the kernels it created: this one would idle on, holding its
+        # memory (~1 GB with the compiled programs), until the suite ends
+        if km.has_kernel:
+            km.shutdown_kernel(now=True)
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert not errors

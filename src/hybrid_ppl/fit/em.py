@@ -42,7 +42,10 @@ def init_state(spec: RARHMM, params: dict, key, num_iters) -> EMState:
     """EM state for one run from ``params``; ``key`` seeds the transitions' mini-batches."""
     opt_state = spec.transitions.init_opt(_trans(params), key)
     false = jnp.zeros((), bool)
-    return EMState(params, params, opt_state, jnp.array(-jnp.inf), false, false, false,
+    # a strongly typed -inf: a weak-typed one would make the state after the first chunk a new
+    # input type, and the chunk runner would compile twice per fit
+    dtype = jnp.result_type(*jax.tree.leaves(params))
+    return EMState(params, params, opt_state, jnp.full((), -jnp.inf, dtype), false, false, false,
                    jnp.asarray(num_iters, jnp.int32))
 
 
