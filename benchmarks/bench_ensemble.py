@@ -43,14 +43,18 @@ def rules(fits, score):
             "mean forecast of M": score(hp.Ensemble(fits))}
 
 
-def run_draws(name, members, shrink):
+def run_draws(name, members, shrink, degree=1, link=None):
+    """``degree``: of the regimes' polynomial (2: ``hp.PolynomialAutoRegressive``); ``link``:
+    ``(num_steps, weight_scale)`` of the neural link (None: the library's defaults)."""
     env, observation, K, hidden, T, horizons = SETTINGS[name]
     H = horizons[-1]
     data = draws(env, observation, T, 20)
     D, U = data[0][0].shape[-1], data[0][1].shape[-1]
     prior = replace(hp.AutoRegressive().prior, shrinkage=shrink)
-    spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden),
-                     dynamics=hp.AutoRegressive(lags=1, prior=prior))
+    dyn = (hp.AutoRegressive(lags=1, prior=prior) if degree == 1 else
+           hp.PolynomialAutoRegressive(lags=1, prior=prior, degree=degree))
+    kw = {} if link is None else {"num_steps": link[0], "weight_scale": link[1]}
+    spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **kw), dynamics=dyn)
     fits = [hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], seed=m, progress=False)
             for m in range(members)]
     rows = [rules([f[i] for f in fits], lambda g, x=x: g.nmse(x[2], x[3], horizons=[H])[H])
@@ -58,13 +62,13 @@ def run_draws(name, members, shrink):
     return {r: [row[r] for row in rows] for r in rows[0]}, H
 
 
-def run_study(task, K, members):
+def run_study(task, K, members, model="rarhmm"):
     protocol = sysid.FULL
     t = sysid.TASKS[task]
     pool, test, idx = sysid.task_data(task, protocol)
     obs, act = sysid._arrays(pool, t)
     tobs, tact = sysid._arrays(test, t)
-    spec = sysid.family("rarhmm", K, task, obs.shape[-1], act.shape[-1], protocol)
+    spec = sysid.family(model, K, task, obs.shape[-1], act.shape[-1], protocol)
     fits = [spec.fit_many([(obs[i], act[i]) for i in idx], seed=protocol.fit_seed + m)
             for m in range(members)]
     rows = [rules([f[i] for f in fits],
@@ -79,14 +83,22 @@ def main():
     ap.add_argument("--study", nargs="*", default=[], help="TASK:K, e.g. pendulum-trig:9")
     ap.add_argument("--members", type=int, default=4)
     ap.add_argument("--shrink", type=float, default=0.0)
+    ap.add_argument("--degree", type=int, default=1,
+                    help="--settings: regimes polynomial of this degree in [x, u]")
+    ap.add_argument("--study-link", action="store_true",
+                    help="--settings: the study's neural link (sysid.FULL's steps and scale)")
+    ap.add_argument("--model", default="rarhmm", choices=["rarhmm", "quadratic"],
+                    help="--study: the study's family whose seeds are ensembled")
     args = parse(ap)
     M = args.members
     print(f"M = {M} members")
     out = {}
     for name in args.settings:
         t0 = time.perf_counter()
-        res, H = run_draws(name, M, args.shrink)
-        print(f"\n### {name}, shrinkage {args.shrink:g}, h = {H}, 20 draws "
+        link = (sysid.FULL.link_steps, sysid.FULL.link_scale) if args.study_link else None
+        res, H = run_draws(name, M, args.shrink, args.degree, link)
+        print(f"\n### {name}, degree {args.degree}, shrinkage {args.shrink:g}, "
+              f"link {link or 'default'}, h = {H}, 20 draws "
               f"({time.perf_counter() - t0:.0f} s)\n| rule | median | mean | worst (w/m) |\n"
               "|---|---|---|---|")
         for rule, v in res.items():
@@ -98,11 +110,11 @@ def main():
     for item in args.study:
         task, K = item.split(":")
         t0 = time.perf_counter()
-        res = run_study(task, int(K), M)
+        res = run_study(task, int(K), M, args.model)
         hs = sysid.TASKS[task].horizons
         ref = paper.get(task, {}).get("rAR-HMM", {})
-        print(f"\n### {task}, rAR-HMM K = {K} (the study's spec), 24 splits, the study's test "
-              f"set ({time.perf_counter() - t0:.0f} s): mean (worst split)\n"
+        print(f"\n### {task}, {sysid.LABELS[args.model]} K = {K} (the study's spec), 24 splits, "
+              f"the study's test set ({time.perf_counter() - t0:.0f} s): mean (worst split)\n"
               "| rule | " + " | ".join(f"h={h}" for h in hs) + " |\n|---|"
               + "---|" * len(hs))
         print("| paper's rAR-HMM | " + " | ".join(

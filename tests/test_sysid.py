@@ -62,6 +62,9 @@ def test_the_quadratic_family_is_the_rarhmm_with_quadratic_regimes():
     assert quad.dynamics.prior == lin.dynamics.prior  # the task's shrinkage, the same link
     assert quad.dynamics.prior.shrinkage == sysid.TASKS[TASK].shrinkage
     assert quad.transitions == lin.transitions and quad.num_states == 3
+    ens = sysid.family("quadratic-ensemble", 3, TASK, 3, 1, TINY)  # its seeds, ensembled
+    assert ens.em == sysid.family("quadratic", 3, TASK, 3, 1, TINY)
+    assert ens.members == TINY.members
 
 
 def test_the_ensemble_is_the_library_ensemble(study):
@@ -144,6 +147,24 @@ def test_figures_and_table(study):
     row = next(line for line in md.splitlines() if line.startswith("| rAR-HMM ensemble (2) |"))
     assert row.endswith(f"| {paper_rarhmm:.2g} |")  # set against the paper's rAR-HMM
     assert "100-step test rollouts" in md
+    assert "| noise-free simulator (from the true state) | — |" in md
+
+
+def test_the_simulator_floor_is_the_process_noise(study):
+    """The stored reference: from each true state, the noise-free step with the recorded
+    actions. One step ahead its error is the process noise alone: a variance ``s2`` on the angle
+    and on the velocity gives ``E|y - yhat|^2 ~ 2 s2`` per step in [cos, sin, velocity]."""
+    _, results = study
+    sim = results[TASK]["simulator"]
+    assert set(sim) == set(sysid.evaluations(TASK, TINY)) == {"test", "test100"}
+    _, test, _ = sysid.task_data(TASK, TINY)
+    y = test.obs[:, 1:]
+    spread = np.sum((y - y.mean(1, keepdims=True)) ** 2, (1, 2))
+    expected = np.mean(2 * hp.envs.pendulum.Params().noise_var * y.shape[1] / spread)
+    assert sim["test"]["1"] == pytest.approx(expected, rel=0.25)
+    assert sim["test"]["25"] > 10 * sim["test"]["1"]  # the noise compounds along the horizon
+    # the ball's test rollouts are also scored on the training rollouts' length
+    assert sysid.evaluations("ball", sysid.FULL) == {"test": 250, "test150": 150}
 
 
 def test_bad_input(study, tmp_path):

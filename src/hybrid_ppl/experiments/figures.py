@@ -17,9 +17,9 @@ import numpy as np
 from . import sysid
 
 ORDER = tuple(sysid.LABELS[m] for m in sysid.MODELS)
-COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C0", "C2", "C1", "C4", "C5"), strict=True))
+COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C8", "C0", "C2", "C1", "C4", "C5"), strict=True))
 # the paper's row each extension is compared against
-PAPER = {"rAR-HMM ensemble": "rAR-HMM", "quadratic rAR-HMM": "rAR-HMM"}
+PAPER = {sysid.LABELS[m]: "rAR-HMM" for m in ("ensemble", "quadratic", "quadratic-ensemble")}
 FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
 
 
@@ -40,6 +40,11 @@ def plot_task(result: dict, ax, test: str = "test") -> None:
         hs = sorted(int(h) for h in ref)
         ax.plot(hs, np.maximum([ref[str(h)] for h in hs], FLOOR), "--", color=COLORS["rAR-HMM"],
                 label="rAR-HMM, paper")
+    sim = result.get("simulator", {}).get(test)
+    if sim:
+        hs = [int(h) for h in sim]
+        ax.plot(hs, np.maximum([sim[str(h)] for h in hs], FLOOR), ":", color="k",
+                label="noise-free simulator")
     ax.set_yscale("log")
     ax.set_xlabel("horizon h (steps)")
     ax.set_ylabel("NMSE")
@@ -88,14 +93,20 @@ def _label(e: dict) -> str:
     return name + ("" if "clip" in e else " †")
 
 
+def _short_tests(entry: dict) -> list[str]:
+    """The entry's scores on shortened test rollouts: ``["test100"]``, ``["test150"]``."""
+    return [k for k in entry if k[:4] == "test" and k[4:].isdigit()]
+
+
 def _fmt(x) -> str:
     return "—" if x is None else ("0" if x == 0 else f"{x:.2g}")
 
 
 def table(results: dict) -> str:
     """Markdown: per task and family (best size) the mean NMSE over the splits at the paper's
-    table horizons, ours (worst split in parentheses) vs the paper's, parameter counts, and the
-    rAR-HMM on the 100-step test rollouts of the authors' code. The extensions (ensemble,
+    table horizons, ours (worst split in parentheses) vs the paper's, parameter counts, the
+    noise-free simulator, and the rAR-HMM on shortened test rollouts (:func:`sysid.evaluations`:
+    the authors' code's 100 steps; the ball's training length). The extensions (ensembles,
     quadratic regimes), not in the paper, are set against the paper's rAR-HMM."""
     ref = paper()
     lines = []
@@ -120,13 +131,17 @@ def table(results: dict) -> str:
                 cells += [ours, _fmt(paper_row.get(h))]
             lines.append(f"| {_label(e)} | {e['num_params']} "
                          f"({p.get('total', '—')}) | " + " | ".join(cells) + " |")
-        short = sysid.best(result, "test100").get("rAR-HMM")
-        if short:
+        sim = result.get("simulator", {}).get("test")
+        if sim:
+            lines.append("| noise-free simulator (from the true state) | — | " + " | ".join(
+                f"{_fmt(sim.get(h))} | " for h in hs) + "|")
+        for key in _short_tests(best.get("rAR-HMM", {})):
+            short = sysid.best(result, key)["rAR-HMM"]
             cells = []
             for h in hs:
-                s = short["test100"].get(h)
+                s = short[key].get(h)
                 cells += ["—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})", ""]
-            lines.append(f"| {_label(short)}, 100-step test rollouts | "
+            lines.append(f"| {_label(short)}, {key[4:]}-step test rollouts | "
                          f"{short['num_params']} | " + " | ".join(cells) + " |")
         lines.append("")
     if any("clip" not in e for r in results.values() for e in r["entries"].values()):

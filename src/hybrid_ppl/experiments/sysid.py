@@ -28,10 +28,12 @@ from ..config import require_x64
 from ..model import ARHMM, RARHMM
 from .records import check_names, compile_seconds, load, machine, versions, write_json
 
-MODELS = ("rarhmm", "ensemble", "quadratic", "arhmm", "fnn", "rnn", "lstm", "gp")
+MODELS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm", "fnn", "rnn", "lstm",
+          "gp")
 LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "quadratic": "quadratic rAR-HMM",
-          "arhmm": "AR-HMM", "fnn": "FNN", "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
-HMMS = ("rarhmm", "ensemble", "quadratic", "arhmm")
+          "quadratic-ensemble": "quadratic rAR-HMM ensemble", "arhmm": "AR-HMM", "fnn": "FNN",
+          "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
+HMMS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm")
 LONG = (1, 5, 10, 15, 20, 25)
 
 
@@ -75,7 +77,8 @@ class Protocol:
     existed were scored unclipped); ``members``: fits per split of the ``ensemble`` family, the
     rAR-HMM from seeds ``fit_seed, ..., fit_seed + members - 1`` forecasting with their mean
     (:class:`hybrid_ppl.Ensemble`; stored with each entry, and its first member is the
-    ``rarhmm`` entry's fit)."""
+    ``rarhmm`` entry's fit), and likewise of ``quadratic-ensemble`` from the ``quadratic``
+    family."""
 
     num_pool: int = 25
     num_per_split: int = 10
@@ -91,6 +94,7 @@ class Protocol:
     fit_seed: int = 0
     grids: dict = field(default_factory=lambda: {
         "rarhmm": (3, 5, 7, 9), "ensemble": (5, 9), "quadratic": (3, 5, 7, 9),
+        "quadratic-ensemble": (5, 9),
         "arhmm": (3, 5, 7, 9), "fnn": (16, 32, 64, 128, 256, 512), "rnn": (16, 32, 64, 128, 256),
         "lstm": (16, 32, 64, 128), "gp": (0,)})
     ball_k: tuple[int, ...] = (2,)
@@ -107,8 +111,8 @@ class Protocol:
 
 FULL = Protocol()
 QUICK = Protocol(num_splits=3, em_iters=50, members=2, grids={
-    "rarhmm": (5,), "ensemble": (5,), "quadratic": (5,), "arhmm": (5,), "fnn": (32,),
-    "rnn": (32,), "lstm": (32,), "gp": (0,)})
+    "rarhmm": (5,), "ensemble": (5,), "quadratic": (5,), "quadratic-ensemble": (5,),
+    "arhmm": (5,), "fnn": (32,), "rnn": (32,), "lstm": (32,), "gp": (0,)})
 
 
 # ---- data ----------------------------------------------------------------------------------
@@ -123,6 +127,50 @@ def task_data(task: str, protocol: Protocol):
     idx = envs.splits(protocol.num_pool, protocol.num_per_split, protocol.num_splits,
                       seed=protocol.split_seed)
     return pool, test, idx
+
+
+def evaluations(task: str, protocol: Protocol) -> dict:
+    """``{key: steps}``: the test rollouts every fit is scored on, cut to ``steps``. ``test``:
+    the protocol's; ``test100``: the authors' code's 100 steps (where the horizons fit in them);
+    ``test<n>``: the training rollouts' length ``n`` where it is shorter than the test's (the
+    ball: the test's later steps hold slower bounces than any training rollout reaches)."""
+    t = TASKS[task]
+    out = {"test": protocol.test_steps}
+    if t.horizons[-1] < protocol.short_test_steps - 1:
+        out[f"test{protocol.short_test_steps}"] = protocol.short_test_steps
+    if t.horizons[-1] < t.num_steps - 1 and t.num_steps < protocol.test_steps:
+        out[f"test{t.num_steps}"] = t.num_steps
+    return out
+
+
+def simulator(task: str, protocol: Protocol, test=None) -> dict:
+    """``{key: {h: NMSE}}`` (keys of :func:`evaluations`) of the noise-free simulator on the
+    test set: from every test step's true state, the system's deterministic ``step`` with the
+    recorded actions, scored as the models are. A floor no model forecasting from the
+    observations can be expected to beat (its error is the process noise's)."""
+    from .. import forecast
+    t = TASKS[task]
+    if test is None:
+        test = task_data(task, protocol)[1]
+    system = envs.get_system(t.env)
+    params = system.Params()
+    H = t.horizons[-1]
+
+    def rollout(x, acts):  # (S,), (H, U) -> (H, D): observations after 1..H steps
+        def body(x, a):
+            x = system.step(params, x, a)
+            return x, system.observe(x, t.observation)
+        return jax.lax.scan(body, x, acts)[1]
+
+    out = {}
+    for key, n in evaluations(task, protocol).items():
+        states, act = test.state[:, :n], test.act[:, :n]
+        window = np.minimum(np.arange(n)[:, None] + np.arange(H), n - 1)  # (n, H) action steps
+        pred = jax.jit(jax.vmap(jax.vmap(rollout)))(states, act[:, window])  # (N, n, H, D)
+        scores = forecast.mean_nmse(test.obs[:, :n], np.asarray(pred), np.full(len(act), n),
+                                    t.horizons, 0)
+        out[key] = {str(h): float(v) for h, v in scores.items()}
+    return out
 
 
 def _arrays(data, task: Task):
@@ -168,14 +216,14 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
     t = TASKS[task]
     prior = replace(AutoRegressive().prior, shrinkage=t.shrinkage)
     dyn = AutoRegressive(prior=prior)
-    if model in ("rarhmm", "ensemble", "quadratic"):
-        if model == "quadratic":  # regimes quadratic in [x, u] (beyond the paper)
+    if model in ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble"):
+        if model.startswith("quadratic"):  # regimes quadratic in [x, u] (beyond the paper)
             dyn = PolynomialAutoRegressive(prior=prior, degree=2)
         link = Neural((t.hidden,), num_steps=protocol.link_steps,
                       weight_scale=protocol.link_scale)
         em = EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn),
                 protocol.em_iters, protocol.restarts)
-        return EnsembleEM(em, protocol.members) if model == "ensemble" else em
+        return EnsembleEM(em, protocol.members) if model.endswith("ensemble") else em
     if model == "arhmm":
         return EM(ARHMM(size, obs_dim, act_dim, dynamics=dyn), protocol.em_iters,
                   protocol.restarts)
@@ -207,10 +255,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     with compile_seconds() as c_fit:
         fits = spec.fit_many(datasets, seed=protocol.fit_seed)
     fit_s = time.perf_counter() - t0
-    evals = {"test": (tobs, tact)}
-    if t.horizons[-1] < protocol.short_test_steps - 1:  # the authors' 100-step test rollouts
-        n = protocol.short_test_steps
-        evals["test100"] = (tobs[:, :n], tact[:, :n])
+    evals = {k: (tobs[:, :n], tact[:, :n]) for k, n in evaluations(task, protocol).items()}
     scores, eval_s = {k: [] for k in evals}, []
     hmm = isinstance(spec, EM | EnsembleEM)
     clip = {"clip": protocol.clip} if hmm else {}  # the baselines' is in spec
@@ -258,8 +303,8 @@ def _write(path: Path, result: dict) -> None:
     write_json(path, result)
     rows = ["task,model,size,num_params,test,horizon,mean,std,median,worst,fit_seconds"]
     for e in result["entries"].values():
-        for k in ("test", "test100"):
-            for h, s in e.get(k, {}).items():
+        for k in (k for k in e if k == "test" or k[:4] == "test" and k[4:].isdigit()):
+            for h, s in e[k].items():
                 rows.append(f"{result['task']},{e['model']},{e['size']},{e['num_params']},{k},"
                             f"{h},{s['mean']:.6g},{s['std']:.6g},{s['median']:.6g},"
                             f"{s['worst']:.6g},{e['fit_seconds']:.3f}")
@@ -321,6 +366,10 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
             bar.update(protocol.num_splits)
     if bar is not None:
         bar.close()
+    for t in tasks:  # the reference every family is measured against
+        if "simulator" not in results[t]:
+            results[t]["simulator"] = simulator(t, protocol, data[t][1] if t in data else None)
+            _write(out / f"{t}.json", results[t])
     return results
 
 
