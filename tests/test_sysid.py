@@ -101,22 +101,25 @@ def test_resume_after_interruption_gives_the_same_file(study):
 
 
 def test_a_new_family_joins_a_stored_study(study):
-    """A study stored before a family (or size) existed takes it without --fresh, and an entry
-    stored with another ensemble size is recomputed; the other entries are kept."""
+    """A study stored before a family (or size) existed takes it without --fresh; an entry
+    stored with another ensemble size, or without one of the protocol's tests, is recomputed,
+    and a missing simulator reference is added; the other entries are kept."""
     out, _ = study
     path = out / f"{TASK}.json"
     full = json.loads(path.read_text())
     old = json.loads(path.read_text())
-    del old["protocol"]["grids"]["ensemble"]
+    del old["protocol"]["grids"]["ensemble"], old["simulator"], old["entries"]["arhmm/2"]["test100"]
     old["entries"]["ensemble/2"].update(members=5, fit_seconds=-1.0)
     old["entries"]["rarhmm/2"]["fit_seconds"] = -1.0
     path.write_text(json.dumps(old))
-    again = sysid.run([TASK], ["rarhmm", "ensemble"], TINY, out, progress=False)[TASK]
+    again = sysid.run([TASK], ["rarhmm", "ensemble", "arhmm"], TINY, out, progress=False)[TASK]
     new = again["entries"]["ensemble/2"]
     assert new["members"] == 2 and new["fit_seconds"] > 0
     assert new["test"] == full["entries"]["ensemble/2"]["test"]
+    assert again["entries"]["arhmm/2"]["test100"] == full["entries"]["arhmm/2"]["test100"]
     assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # kept
     assert again["protocol"]["grids"] == full["protocol"]["grids"]
+    assert again["simulator"] == full["simulator"]
     path.write_text(json.dumps(full))
 
 

@@ -346,8 +346,9 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     for t, m, s in units:
         key = f"{m}/{s}"
         stored = results[t]["entries"].get(key)
-        # stored, and (an ensemble's) with the protocol's number of members
-        done = stored is not None and stored.get("members", protocol.members) == protocol.members
+        # stored, scored on every test of the protocol, and (an ensemble's) with its members
+        done = (stored is not None and all(k in stored for k in evaluations(t, protocol))
+                and stored.get("members", protocol.members) == protocol.members)
         if done and not redo:
             if bar is not None:
                 bar.update(protocol.num_splits)
