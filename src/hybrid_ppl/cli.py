@@ -21,7 +21,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--task", nargs="+", default=list(sysid.TASKS), choices=list(sysid.TASKS))
     s.add_argument("--models", nargs="+", default=list(sysid.MODELS), choices=sysid.MODELS)
     s.add_argument("--quick", action="store_true",
-                   help="3 splits, one size per family, 50 EM iterations (a few minutes)")
+                   help="3 splits, one size per family, 50 EM iterations (~9 min on 2 cores)")
     s.add_argument("--splits", type=int, default=None, help="override the number of splits")
     s.add_argument("--out", default="results", help="results root (default: results)")
     s.add_argument("--fresh", action="store_true", help="discard stored entries and start over")
