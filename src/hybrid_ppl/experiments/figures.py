@@ -93,11 +93,6 @@ def _label(e: dict) -> str:
     return name + ("" if "clip" in e else " †")
 
 
-def _short_tests(entry: dict) -> list[str]:
-    """The entry's scores on shortened test rollouts: ``["test100"]``, ``["test150"]``."""
-    return [k for k in entry if k[:4] == "test" and k[4:].isdigit()]
-
-
 def _fmt(x) -> str:
     return "—" if x is None else ("0" if x == 0 else f"{x:.2g}")
 
@@ -135,7 +130,8 @@ def table(results: dict) -> str:
         if sim:
             lines.append("| noise-free simulator (from the true state) | — | " + " | ".join(
                 f"{_fmt(sim.get(h))} | " for h in hs) + "|")
-        for key in _short_tests(best.get("rAR-HMM", {})):
+        shortened = [k for k in sysid.scored_tests(best.get("rAR-HMM", {})) if k != "test"]
+        for key in shortened:
             short = sysid.best(result, key)["rAR-HMM"]
             cells = []
             for h in hs:

@@ -143,6 +143,12 @@ def evaluations(task: str, protocol: Protocol) -> dict:
     return out
 
 
+def scored_tests(entry: dict) -> list[str]:
+    """The keys of an entry's (or the simulator's) scores: ``test`` and its shortened
+    versions (``test100``, ``test150``: :func:`evaluations`)."""
+    return [k for k in entry if k == "test" or k[:4] == "test" and k[4:].isdigit()]
+
+
 def simulator(task: str, protocol: Protocol, test=None) -> dict:
     """``{key: {h: NMSE}}`` (keys of :func:`evaluations`) of the noise-free simulator on the
     test set: from every test step's true state, the system's deterministic ``step`` with the
@@ -303,7 +309,7 @@ def _write(path: Path, result: dict) -> None:
     write_json(path, result)
     rows = ["task,model,size,num_params,test,horizon,mean,std,median,worst,fit_seconds"]
     for e in result["entries"].values():
-        for k in (k for k in e if k == "test" or k[:4] == "test" and k[4:].isdigit()):
+        for k in scored_tests(e):
             for h, s in e[k].items():
                 rows.append(f"{result['task']},{e['model']},{e['size']},{e['num_params']},{k},"
                             f"{h},{s['mean']:.6g},{s['std']:.6g},{s['median']:.6g},"
