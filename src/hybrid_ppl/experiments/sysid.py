@@ -168,13 +168,13 @@ def simulator(task: str, protocol: Protocol, test=None) -> dict:
             return x, system.observe(x, t.observation)
         return jax.lax.scan(body, x, acts)[1]
 
+    # one rollout of the whole test set: a shortened test's targets are a subset of its own
+    N, T = test.act.shape[:2]
+    window = np.minimum(np.arange(T)[:, None] + np.arange(H), T - 1)  # (T, H) action steps
+    pred = np.asarray(jax.jit(jax.vmap(jax.vmap(rollout)))(test.state, test.act[:, window]))
     out = {}
-    for key, n in evaluations(task, protocol).items():
-        states, act = test.state[:, :n], test.act[:, :n]
-        window = np.minimum(np.arange(n)[:, None] + np.arange(H), n - 1)  # (n, H) action steps
-        pred = jax.jit(jax.vmap(jax.vmap(rollout)))(states, act[:, window])  # (N, n, H, D)
-        scores = forecast.mean_nmse(test.obs[:, :n], np.asarray(pred), np.full(len(act), n),
-                                    t.horizons, 0)
+    for key, n in evaluations(task, protocol).items():  # pred (N, T, H, D)
+        scores = forecast.mean_nmse(test.obs[:, :n], pred[:, :n], np.full(N, n), t.horizons, 0)
         out[key] = {str(h): float(v) for h, v in scores.items()}
     return out
 
