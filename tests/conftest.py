@@ -1,10 +1,14 @@
 import os
 
+# The suite's time is mostly XLA compiling small programs, which run for milliseconds: LLVM's
+# optimisation passes are skipped (backend level 0). Semantics are unchanged (no fast math);
+# test_fit_trust.py alone went 183 -> 138 s.
+flags = [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # Two workers share two cores: one XLA thread each. With XLA's default thread pool, the
     # suite on 2 workers took 42 min of CPU for 30 min of wall time (serially: 22 and 21).
-    os.environ["XLA_FLAGS"] = " ".join(
-        [os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"]).strip()
+    flags.append("--xla_cpu_multi_thread_eigen=false")
+os.environ["XLA_FLAGS"] = " ".join(flags).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -46,7 +46,7 @@ def test_policy_shape_and_bounds(system):
     assert np.all(np.abs(np.asarray(u)) <= mod.Params().umax)
     # deterministic: the key and t are ignored; the bare actor dict works too
     u2 = policy(jax.random.key(7), states[0], 3, params["actor"])
-    np.testing.assert_array_equal(np.asarray(u2), np.asarray(u[0]))
+    np.testing.assert_allclose(np.asarray(u2), np.asarray(u[0]), rtol=1e-12, atol=1e-12)
     # DAgger's labels: the same mean action at a batch of states (shipped params by default)
     np.testing.assert_allclose(sac.label(system, states), np.asarray(u), rtol=1e-12, atol=1e-12)
 
