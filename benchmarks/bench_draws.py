@@ -21,7 +21,8 @@ Configuration (default: the library's defaults on the PYTHONPATH):
         sequences, the one with the best log-likelihood of the 2 held back is continued for N EM
         iterations on all 10.
     --init-min-frac / --init-floor / --init-feats: prototype initialisations (kmeans_minsize);
-    --link-steps / --link-scale: the neural link's Adam steps per M-step and weight prior std.
+    --link-steps / --link-scale: the neural link's Adam steps per M-step and weight prior std;
+    --clip: the forecasts' bound (``fit.nmse(..., clip=)``).
 """
 
 from __future__ import annotations
@@ -209,6 +210,9 @@ def main():
     ap.add_argument("--degree", type=int, default=1,
                     help="dynamics polynomial in [x, u] of this degree "
                     "(hp.PolynomialAutoRegressive; 1: the linear AutoRegressive)")
+    ap.add_argument("--clip", type=float, default=1.0,
+                    help="forecast states stay in the training range widened by this fraction "
+                    "of its width (the library's default 1.0; 0: the training range itself)")
     ap.add_argument("--label", default=None)
     args = parse(ap)
     if args.init_min_frac is not None or args.init_floor or args.init_feats != "xud":
@@ -261,17 +265,18 @@ def main():
                                   restarts=1, seed=r, progress=False)
             rows = []
             for f, (_, _, to, ta) in zip(fits, data, strict=True):
-                nm = f.nmse(to, ta, horizons=horizons)
+                nm = f.nmse(to, ta, horizons=horizons, clip=args.clip)
                 ll = float(f.log_likelihood(to, ta).sum() / (to.shape[0] * to.shape[1]))
-                cnm = f.nmse(co, ca, horizons=horizons)
+                cnm = f.nmse(co, ca, horizons=horizons, clip=args.clip)
                 cll = float(f.log_likelihood(co, ca).sum() / (co.shape[0] * co.shape[1]))
                 rows.append({"objective": float(f.history[-1]), "ll": ll, "c_ll": cll,
                              **{f"h{h}": float(v) for h, v in nm.items()},
                              **{f"c_h{h}": float(v) for h, v in cnm.items()}})
             per_restart.append(rows)
             if r == 0 and args.cross:  # every fit on every draw's test set
-                M = np.array([[f.nmse(x[2], x[3], horizons=[horizons[-1]])[horizons[-1]]
-                               for x in data] for f in fits])
+                H = horizons[-1]
+                M = np.array([[f.nmse(x[2], x[3], horizons=[H], clip=args.clip)[H] for x in data]
+                              for f in fits])
                 by_test, by_fit = np.median(M, 0), np.median(M, 1)
                 print(f"cross ({name}, seed 0): h={horizons[-1]} NMSE of fit i on test set j; "
                       f"median over fits per test set {by_test.min():.3g}-{by_test.max():.3g} "
@@ -295,8 +300,8 @@ def main():
                 best = cands[int(np.argmax(scores[:, i]))][i]
                 # continue the chosen restart on all 10 sequences
                 f = hp.fit_em(spec, o, a, init=best, num_iters=args.heldback, progress=False)
-                nm = f.nmse(to, ta, horizons=horizons)
-                cnm = f.nmse(co, ca, horizons=horizons)
+                nm = f.nmse(to, ta, horizons=horizons, clip=args.clip)
+                cnm = f.nmse(co, ca, horizons=horizons, clip=args.clip)
                 heldback.append({
                     "objective": float(f.history[-1]),
                     "ll": float(f.log_likelihood(to, ta).sum() / (to.shape[0] * to.shape[1])),

@@ -43,9 +43,10 @@ def rules(fits, score):
             "mean forecast of M": score(hp.Ensemble(fits))}
 
 
-def run_draws(name, members, shrink, degree=1, link=None):
+def run_draws(name, members, shrink, degree=1, link=None, clip=1.0):
     """``degree``: of the regimes' polynomial (2: ``hp.PolynomialAutoRegressive``); ``link``:
-    ``(num_steps, weight_scale)`` of the neural link (None: the library's defaults)."""
+    ``(num_steps, weight_scale)`` of the neural link (None: the library's defaults); ``clip``:
+    the forecasts' bound (``nmse(..., clip=)``)."""
     env, observation, K, hidden, T, horizons = SETTINGS[name]
     H = horizons[-1]
     data = draws(env, observation, T, 20)
@@ -57,7 +58,8 @@ def run_draws(name, members, shrink, degree=1, link=None):
     spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **kw), dynamics=dyn)
     fits = [hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], seed=m, progress=False)
             for m in range(members)]
-    rows = [rules([f[i] for f in fits], lambda g, x=x: g.nmse(x[2], x[3], horizons=[H])[H])
+    rows = [rules([f[i] for f in fits],
+                  lambda g, x=x: g.nmse(x[2], x[3], horizons=[H], clip=clip)[H])
             for i, x in enumerate(data)]
     return {r: [row[r] for row in rows] for r in rows[0]}, H
 
@@ -72,7 +74,7 @@ def run_study(task, K, members, model="rarhmm"):
     fits = [spec.fit_many([(obs[i], act[i]) for i in idx], seed=protocol.fit_seed + m)
             for m in range(members)]
     rows = [rules([f[i] for f in fits],
-                  lambda g: g.nmse(tobs, tact, horizons=t.horizons, clip=protocol.clip))
+                  lambda g: g.nmse(tobs, tact, horizons=t.horizons, clip=t.clip))
             for i in range(len(idx))]
     return {r: {h: [row[r][h] for row in rows] for h in t.horizons} for r in rows[0]}
 
@@ -83,6 +85,9 @@ def main():
     ap.add_argument("--study", nargs="*", default=[], help="TASK:K, e.g. pendulum-trig:9")
     ap.add_argument("--members", type=int, default=4)
     ap.add_argument("--shrink", type=float, default=0.0)
+    ap.add_argument("--clip", type=float, default=1.0,
+                    help="--settings: the forecasts' bound (training range widened by this "
+                    "fraction of its width; 0: the range itself)")
     ap.add_argument("--degree", type=int, default=1,
                     help="--settings: regimes polynomial of this degree in [x, u]")
     ap.add_argument("--study-link", action="store_true",
@@ -96,9 +101,9 @@ def main():
     for name in args.settings:
         t0 = time.perf_counter()
         link = (sysid.FULL.link_steps, sysid.FULL.link_scale) if args.study_link else None
-        res, H = run_draws(name, M, args.shrink, args.degree, link)
+        res, H = run_draws(name, M, args.shrink, args.degree, link, args.clip)
         print(f"\n### {name}, degree {args.degree}, shrinkage {args.shrink:g}, "
-              f"link {link or 'default'}, h = {H}, 20 draws "
+              f"link {link or 'default'}, clip {args.clip:g}, h = {H}, 20 draws "
               f"({time.perf_counter() - t0:.0f} s)\n| rule | median | mean | worst (w/m) |\n"
               "|---|---|---|---|")
         for rule, v in res.items():

@@ -43,13 +43,14 @@ def test_files_and_numbers(study):
 
 
 def test_the_study_is_the_library_fit(study):
-    """An entry's numbers are those of fitting one split with the library directly."""
+    """An entry's numbers are those of fitting one split with the library directly, its
+    forecasts bounded by the task's ``clip``."""
     _, results = study
     pool, test, idx = sysid.task_data(TASK, TINY)
     spec = sysid.family("arhmm", 2, TASK, 3, 1, TINY).spec
     fit = spec.fit(pool.obs[idx[1]], pool.act[idx[1]], num_iters=TINY.em_iters, progress=False,
                    seed=TINY.fit_seed)
-    direct = fit.nmse(test.obs, test.act, horizons=[1, 25])
+    direct = fit.nmse(test.obs, test.act, horizons=[1, 25], clip=sysid.TASKS[TASK].clip)
     e = results[TASK]["entries"]["arhmm/2"]["test"]
     assert e["1"]["values"][1] == pytest.approx(direct[1], rel=1e-6)
     assert e["25"]["values"][1] == pytest.approx(direct[25], rel=1e-6)
@@ -75,8 +76,8 @@ def test_the_ensemble_is_the_library_ensemble(study):
     spec = sysid.family("ensemble", 2, TASK, 3, 1, TINY).em.spec
     ens = hp.fit_ensemble(spec, pool.obs[idx[0]], pool.act[idx[0]], members=TINY.members,
                           seed=TINY.fit_seed, num_iters=TINY.em_iters, progress=False)
-    direct = ens.nmse(test.obs, test.act, horizons=[1, 25], clip=TINY.clip)
-    first = ens.members[0].nmse(test.obs, test.act, horizons=[25], clip=TINY.clip)
+    direct = ens.nmse(test.obs, test.act, horizons=[1, 25], clip=sysid.TASKS[TASK].clip)
+    first = ens.members[0].nmse(test.obs, test.act, horizons=[25], clip=sysid.TASKS[TASK].clip)
     entries = results[TASK]["entries"]
     assert entries["ensemble/2"]["test"]["25"]["values"][0] == pytest.approx(direct[25], rel=1e-6)
     assert entries["ensemble/2"]["test"]["1"]["values"][0] == pytest.approx(direct[1], rel=1e-6)
@@ -102,8 +103,9 @@ def test_resume_after_interruption_gives_the_same_file(study):
 
 def test_a_new_family_joins_a_stored_study(study):
     """A study stored before a family (or size) existed takes it without --fresh; an entry
-    stored with another ensemble size, or without one of the protocol's tests, is recomputed,
-    and a missing simulator reference is added; the other entries are kept."""
+    stored with another ensemble size, another forecast bound, or without one of the
+    protocol's tests, is recomputed, and a missing simulator reference is added; the other
+    entries are kept."""
     out, _ = study
     path = out / f"{TASK}.json"
     full = json.loads(path.read_text())
@@ -111,12 +113,15 @@ def test_a_new_family_joins_a_stored_study(study):
     del old["protocol"]["grids"]["ensemble"], old["simulator"], old["entries"]["arhmm/2"]["test100"]
     old["entries"]["ensemble/2"].update(members=5, fit_seconds=-1.0)
     old["entries"]["rarhmm/2"]["fit_seconds"] = -1.0
+    old["entries"]["arhmm/2"].update(clip=1.0, fit_seconds=-1.0)
     path.write_text(json.dumps(old))
     again = sysid.run([TASK], ["rarhmm", "ensemble", "arhmm"], TINY, out, progress=False)[TASK]
     new = again["entries"]["ensemble/2"]
     assert new["members"] == 2 and new["fit_seconds"] > 0
     assert new["test"] == full["entries"]["ensemble/2"]["test"]
     assert again["entries"]["arhmm/2"]["test100"] == full["entries"]["arhmm/2"]["test100"]
+    assert again["entries"]["arhmm/2"]["clip"] == 0.0 and again["entries"]["arhmm/2"][
+        "fit_seconds"] > 0
     assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # kept
     assert again["protocol"]["grids"] == full["protocol"]["grids"]
     assert again["simulator"] == full["simulator"]
@@ -135,7 +140,7 @@ def test_redo_recomputes_only_the_selected_entries(study):
     assert again["entries"]["arhmm/2"]["fit_seconds"] > 0
     assert again["entries"]["arhmm/2"]["test"] == full["entries"]["arhmm/2"]["test"]
     assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # not selected: kept
-    assert again["entries"]["arhmm/2"]["clip"] == TINY.clip
+    assert again["entries"]["arhmm/2"]["clip"] == sysid.TASKS[TASK].clip == 0.0
     path.write_text(json.dumps(full))
 
 

@@ -54,14 +54,20 @@ class Task:
     # where a rare discontinuous regime (the ball's bounce, the joint space's angle wrap) would
     # be pulled onto the pooled dynamics. Stored with each entry.
     shrinkage: float = 0.0
+    # every model's forecast states stay in the training range widened by this fraction of its
+    # width (FitResult.forecast), chosen on independent data draws (benchmarks/README.md): 0 in
+    # the trig spaces, whose coordinates are bounded and whose velocities saturate at the
+    # system's limits, which rollouts otherwise overshoot; 1 elsewhere, as the cart-pole's
+    # position legitimately leaves its training range. Stored with each entry.
+    clip: float | None = 1.0
 
 
 TASKS = {
     "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
     "pendulum-joint": Task("pendulum", "joint", 250),
-    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0),
+    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0, clip=0.0),
     "cartpole-joint": Task("cartpole", "joint", 250),
-    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0),
+    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0, clip=0.0),
 }
 
 
@@ -71,14 +77,11 @@ class Protocol:
     hidden width for the networks, ``0`` for the GP's one configuration); ``ball_k`` replaces the
     HMM grid on the ball (the paper's K = 2); ``link_steps, link_scale``: the rAR-HMM's neural
     link, Adam steps per M-step and weight prior std (not the library's 20 and 1: chosen on
-    independent data draws, ``benchmarks/README.md``); ``clip``: every model's forecast states
-    stay in the training range widened by this fraction of it
-    (:meth:`hybrid_ppl.FitResult.forecast`; recorded per entry, as entries from before it
-    existed were scored unclipped); ``members``: fits per split of the ``ensemble`` family, the
-    rAR-HMM from seeds ``fit_seed, ..., fit_seed + members - 1`` forecasting with their mean
-    (:class:`hybrid_ppl.Ensemble`; stored with each entry, and its first member is the
-    ``rarhmm`` entry's fit), and likewise of ``quadratic-ensemble`` from the ``quadratic``
-    family."""
+    independent data draws, ``benchmarks/README.md``); ``members``: fits per split of the
+    ``ensemble`` family, the rAR-HMM from seeds ``fit_seed, ..., fit_seed + members - 1``
+    forecasting with their mean (:class:`hybrid_ppl.Ensemble`; stored with each entry, and its
+    first member is the ``rarhmm`` entry's fit), and likewise of ``quadratic-ensemble`` from the
+    ``quadratic`` family. The forecast bound is the task's (:attr:`Task.clip`)."""
 
     num_pool: int = 25
     num_per_split: int = 10
@@ -100,7 +103,6 @@ class Protocol:
     ball_k: tuple[int, ...] = (2,)
     link_steps: int = 100
     link_scale: float = 10.0
-    clip: float | None = 1.0
     members: int = 4
 
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
@@ -236,10 +238,10 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
     if model in ("fnn", "rnn", "lstm"):
         from ..baselines import neural
         return {"fnn": neural.FNN, "rnn": neural.RNN, "lstm": neural.LSTM}[model](
-            width=size, clip_margin=protocol.clip)
+            width=size, clip_margin=t.clip)
     if model == "gp":
         from ..baselines import gp
-        return gp.GP(clip_margin=protocol.clip)
+        return gp.GP(clip_margin=t.clip)
     raise ValueError(f"models: unknown model {model!r}; expected some of {MODELS}")
 
 
@@ -264,7 +266,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     evals = {k: (tobs[:, :n], tact[:, :n]) for k, n in evaluations(task, protocol).items()}
     scores, eval_s = {k: [] for k in evals}, []
     hmm = isinstance(spec, EM | EnsembleEM)
-    clip = {"clip": protocol.clip} if hmm else {}  # the baselines' is in spec
+    clip = {"clip": t.clip} if hmm else {}  # the baselines' is in spec
     with compile_seconds() as c_eval:
         for f in fits:
             t1 = time.perf_counter()
@@ -273,7 +275,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
             eval_s.append(time.perf_counter() - t1)
     entry = {
         "model": LABELS[model], "key": model, "size": int(size),
-        "num_params": int(fits[0].num_params), "clip": protocol.clip,
+        "num_params": int(fits[0].num_params), "clip": t.clip,
         "fit_seconds": fit_s, "fit_compile_seconds": c_fit[0],
         "eval_seconds_first": eval_s[0], "eval_compile_seconds": c_eval[0],
         "eval_seconds_median": float(np.median(eval_s[1:] if len(eval_s) > 1 else eval_s)),
@@ -298,10 +300,10 @@ def _protocol_dict(protocol: Protocol, task: str) -> dict:
     d = dataclasses.asdict(protocol)
     d["grids"] = {m: list(protocol.sizes(m, task)) for m in MODELS}
     d.pop("ball_k")
-    d.pop("clip")  # an evaluation setting, stored with each entry
     d.pop("members")  # the ensemble's, stored with each of its entries
     d["task"] = dataclasses.asdict(TASKS[task])
     d["task"].pop("shrinkage")  # a model setting, stored with each (r)AR-HMM entry
+    d["task"].pop("clip")  # an evaluation setting, stored with each entry
     return json.loads(json.dumps(d))
 
 
@@ -352,8 +354,10 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     for t, m, s in units:
         key = f"{m}/{s}"
         stored = results[t]["entries"].get(key)
-        # stored, scored on every test of the protocol, and (an ensemble's) with its members
+        # stored, scored on every test of the protocol with the task's forecast bound, and (an
+        # ensemble's) with its members
         done = (stored is not None and all(k in stored for k in evaluations(t, protocol))
+                and stored.get("clip") == TASKS[t].clip
                 and stored.get("members", protocol.members) == protocol.members)
         if done and not redo:
             if bar is not None:
