@@ -56,9 +56,9 @@ class Task:
     shrinkage: float = 0.0
     # every model's forecast states stay in the training range widened by this fraction of its
     # width (FitResult.forecast), chosen on independent data draws (benchmarks/README.md): 0 in
-    # the trig spaces, whose coordinates are bounded and whose velocities saturate at the
-    # system's limits, which rollouts otherwise overshoot; 1 elsewhere, as the cart-pole's
-    # position legitimately leaves its training range. Stored with each entry.
+    # the trig spaces, whose coordinates are bounded and whose angular velocities saturate at
+    # limits every split reaches, which rollouts otherwise overshoot; 1 elsewhere (it raised the
+    # error in the joint space, whose angle wraps). Stored with each entry.
     clip: float | None = 1.0
 
 
