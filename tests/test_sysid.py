@@ -156,6 +156,12 @@ def test_figures_and_table(study):
     assert row.endswith(f"| {paper_rarhmm:.2g} |")  # set against the paper's rAR-HMM
     assert "100-step test rollouts" in md
     assert "| noise-free simulator (from the true state) | — |" in md
+    assert "‡" not in md
+    # an entry scored with another forecast bound than its task's is marked, not passed off
+    stale = json.loads((out / f"{TASK}.json").read_text())
+    stale["entries"]["arhmm/2"]["clip"] = 1.0
+    md = figures.table({TASK: stale})
+    assert "| AR-HMM (2) ‡ |" in md and "| rAR-HMM (2) |" in md and "\n‡ scored with" in md
 
 
 def test_the_simulator_floor_is_the_process_noise(study):

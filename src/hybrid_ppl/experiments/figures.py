@@ -35,7 +35,7 @@ def plot_task(result: dict, ax, test: str = "test") -> None:
     for model, e in sorted(sysid.best(result, test).items(), key=lambda kv: ORDER.index(kv[0])):
         hs = [int(h) for h in e[test]]
         mean = np.maximum([e[test][str(h)]["mean"] for h in hs], FLOOR)
-        ax.plot(hs, mean, "o-", color=COLORS[model], label=_label(e), ms=4)
+        ax.plot(hs, mean, "o-", color=COLORS[model], label=_label(e, task), ms=4)
     if ref:
         hs = sorted(int(h) for h in ref)
         ax.plot(hs, np.maximum([ref[str(h)] for h in hs], FLOOR), "--", color=COLORS["rAR-HMM"],
@@ -86,11 +86,18 @@ def write_all(directory, test: str = "test") -> list[Path]:
     return written
 
 
-def _label(e: dict) -> str:
+def _label(e: dict, task: str) -> str:
     """``"FNN (64)"``; the GP has one configuration, no size. A dagger marks an entry whose
-    forecasts were scored unbounded (stored before forecast clipping)."""
+    forecasts were scored unbounded (stored before forecast clipping), a double dagger one
+    scored with another bound than its task's (:func:`_stale`)."""
     name = e["model"] if e["model"] == "GP" else f"{e['model']} ({e['size']})"
-    return name + ("" if "clip" in e else " †")
+    return name + ("" if "clip" in e else " †") + (" ‡" if _stale(e, task) else "")
+
+
+def _stale(e: dict, task: str) -> bool:
+    """Scored with another forecast bound than the task's current ``clip`` (the next run of
+    the study recomputes it)."""
+    return "clip" in e and e["clip"] != sysid.TASKS[task].clip
 
 
 def _fmt(x) -> str:
@@ -124,7 +131,7 @@ def table(results: dict) -> str:
                 ours = "—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})"
                 paper_row = ref["nmse"].get(task, {}).get(PAPER.get(model, model), {})
                 cells += [ours, _fmt(paper_row.get(h))]
-            lines.append(f"| {_label(e)} | {e['num_params']} "
+            lines.append(f"| {_label(e, task)} | {e['num_params']} "
                          f"({p.get('total', '—')}) | " + " | ".join(cells) + " |")
         sim = result.get("simulator", {}).get("test")
         if sim:
@@ -137,9 +144,12 @@ def table(results: dict) -> str:
             for h in hs:
                 s = short[key].get(h)
                 cells += ["—" if s is None else f"{_fmt(s['mean'])} ({_fmt(s['worst'])})", ""]
-            lines.append(f"| {_label(short)}, {key[4:]}-step test rollouts | "
+            lines.append(f"| {_label(short, task)}, {key[4:]}-step test rollouts | "
                          f"{short['num_params']} | " + " | ".join(cells) + " |")
         lines.append("")
     if any("clip" not in e for r in results.values() for e in r["entries"].values()):
         lines.append("† scored before forecast clipping (unbounded forecasts).")
+    if any(_stale(e, t) for t, r in results.items() for e in r["entries"].values()):
+        lines.append("‡ scored with another forecast bound (`clip`) than the task's current one "
+                     "(docs/protocol.md); the next run of the study recomputes it.")
     return "\n".join(lines)
