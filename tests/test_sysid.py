@@ -113,14 +113,14 @@ def test_a_new_family_joins_a_stored_study(study):
     del old["protocol"]["grids"]["ensemble"], old["simulator"], old["entries"]["arhmm/2"]["test100"]
     old["entries"]["ensemble/2"].update(members=5, fit_seconds=-1.0)
     old["entries"]["rarhmm/2"]["fit_seconds"] = -1.0
-    old["entries"]["arhmm/2"].update(clip=1.0, fit_seconds=-1.0)
+    old["entries"]["arhmm/2"].update(clip=0.0, fit_seconds=-1.0)
     path.write_text(json.dumps(old))
     again = sysid.run([TASK], ["rarhmm", "ensemble", "arhmm"], TINY, out, progress=False)[TASK]
     new = again["entries"]["ensemble/2"]
     assert new["members"] == 2 and new["fit_seconds"] > 0
     assert new["test"] == full["entries"]["ensemble/2"]["test"]
     assert again["entries"]["arhmm/2"]["test100"] == full["entries"]["arhmm/2"]["test100"]
-    assert again["entries"]["arhmm/2"]["clip"] == 0.0 and again["entries"]["arhmm/2"][
+    assert again["entries"]["arhmm/2"]["clip"] == 1.0 and again["entries"]["arhmm/2"][
         "fit_seconds"] > 0
     assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # kept
     assert again["protocol"]["grids"] == full["protocol"]["grids"]
@@ -140,7 +140,7 @@ def test_redo_recomputes_only_the_selected_entries(study):
     assert again["entries"]["arhmm/2"]["fit_seconds"] > 0
     assert again["entries"]["arhmm/2"]["test"] == full["entries"]["arhmm/2"]["test"]
     assert again["entries"]["rarhmm/2"]["fit_seconds"] == -1.0  # not selected: kept
-    assert again["entries"]["arhmm/2"]["clip"] == sysid.TASKS[TASK].clip == 0.0
+    assert again["entries"]["arhmm/2"]["clip"] == sysid.TASKS[TASK].clip == 1.0
     path.write_text(json.dumps(full))
 
 
@@ -159,7 +159,7 @@ def test_figures_and_table(study):
     assert "‡" not in md
     # an entry scored with another forecast bound than its task's is marked, not passed off
     stale = json.loads((out / f"{TASK}.json").read_text())
-    stale["entries"]["arhmm/2"]["clip"] = 1.0
+    stale["entries"]["arhmm/2"]["clip"] = 0.0
     md = figures.table({TASK: stale})
     assert "| AR-HMM (2) ‡ |" in md and "| rAR-HMM (2) |" in md and "\n‡ scored with" in md
 

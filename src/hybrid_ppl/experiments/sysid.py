@@ -55,19 +55,19 @@ class Task:
     # be pulled onto the pooled dynamics. Stored with each entry.
     shrinkage: float = 0.0
     # every model's forecast states stay in the training range widened by this fraction of its
-    # width (FitResult.forecast), chosen on independent data draws (benchmarks/README.md): 0 in
-    # the trig spaces, whose coordinates are bounded and whose angular velocities saturate at
-    # limits every split reaches, which rollouts otherwise overshoot; 1 elsewhere (it raised the
-    # error in the joint space, whose angle wraps). Stored with each entry.
+    # width (FitResult.forecast). 1 on every task: the range itself (0) bounds the trig spaces'
+    # rollouts at the velocity saturation and helped on independent draws, but it cut the
+    # study's splits whose data miss one of the limits (benchmarks/README.md). Stored with each
+    # entry; an entry stored with another value is recomputed.
     clip: float | None = 1.0
 
 
 TASKS = {
     "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
     "pendulum-joint": Task("pendulum", "joint", 250),
-    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0, clip=0.0),
+    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0),
     "cartpole-joint": Task("cartpole", "joint", 250),
-    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0, clip=0.0),
+    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0),
 }
 
 
