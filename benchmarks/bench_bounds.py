@@ -34,8 +34,10 @@ sys.path.insert(0, os.path.dirname(__file__))
 from bench_draws import SETTINGS, draws, parse  # noqa: E402
 
 hp.enable_x64()
-LIMITS = {"pendulum": ([-1, -1, -8], [1, 1, 8]),  # trig observations [cos q, sin q, qdot]
-          "cartpole": ([-5, -1, -1, -5, -10], [5, 1, 1, 5, 10])}  # [x, cos, sin, xdot, qdot]
+_P, _C = hp.envs.pendulum.Params(), hp.envs.cartpole.Params()
+HIGH = {"pendulum": [1.0, 1.0, _P.max_speed],  # trig observations [cos q, sin q, qdot]
+        "cartpole": [_C.x_max, 1.0, 1.0, _C.xdot_max, _C.thdot_max]}  # [x, cos, sin, xdot, qdot]
+LIMITS = {env: ([-v for v in high], high) for env, high in HIGH.items()}  # symmetric boxes
 HORIZONS = [1, 5, 10, 15, 20, 25]
 
 
