@@ -1,14 +1,14 @@
 """Bounding forecasts: the training range widened (the default), the range itself, or the
 system's own state limits.
 
-Every forecast state is clipped to a box. The library's box is each fit's training range widened
-by ``clip`` times its width on each side (``clip=1.0``); ``clip=0`` is the range itself. Here a
-third box is the system's known state limits (``LIMITS``: ``cos``, ``sin`` in [-1, 1], the
-pendulum's speed clip ±8 rad/s, the cart-pole's ±5 m, ±5 m/s and ±10 rad/s), put in place of
-the training range of each fit (``input_stats.low/high``) and applied with ``clip=0``. The
-velocities saturate at those limits, and a rollout that misses a saturation by a little runs past
-it for the rest of the horizon; a training range that misses a limit instead cuts legitimate
-test states. Quadratic regimes with the study's link and shrinkage, one start.
+Every forecast state is clipped to a box. The library's default box is each fit's training range
+widened by ``clip`` times its width on each side (``clip=1.0``); ``clip=0`` is the range itself.
+The third box is the system's known state limits, ``bounds=hp.envs.limits(env, "trig")``
+(``cos``, ``sin`` in [-1, 1], the pendulum's speed clip ±8 rad/s, the cart-pole's ±5 m, ±5 m/s
+and ±10 rad/s), on top of the default box (which contains it here). The velocities saturate at
+those limits, and a rollout that misses a saturation by a little runs past it for the rest of the
+horizon; a training range that misses a limit instead cuts legitimate test states. Quadratic
+regimes with the study's link and shrinkage, one start.
 
     .venv/bin/python benchmarks/bench_bounds.py --study pendulum-trig:9 cartpole-trig:9 \\
         --draws pend-trig-9 cart-trig-9
@@ -24,7 +24,6 @@ import dataclasses
 import os
 import sys
 
-import jax.numpy as jnp
 import numpy as np
 
 import hybrid_ppl as hp
@@ -34,29 +33,18 @@ sys.path.insert(0, os.path.dirname(__file__))
 from bench_draws import SETTINGS, draws, parse  # noqa: E402
 
 hp.enable_x64()
-_P, _C = hp.envs.pendulum.Params(), hp.envs.cartpole.Params()
-HIGH = {"pendulum": [1.0, 1.0, _P.max_speed],  # trig observations [cos q, sin q, qdot]
-        "cartpole": [_C.x_max, 1.0, 1.0, _C.xdot_max, _C.thdot_max]}  # [x, cos, sin, xdot, qdot]
-LIMITS = {env: ([-v for v in high], high) for env, high in HIGH.items()}  # symmetric boxes
 HORIZONS = [1, 5, 10, 15, 20, 25]
-
-
-def within_limits(fit, env):
-    """``fit`` with its box set to the system's state limits (the action's range kept)."""
-    lo, hi = (jnp.asarray(v, float) for v in LIMITS[env])
-    st = fit.input_stats
-    return dataclasses.replace(fit, input_stats=st._replace(
-        low=st.low.at[:lo.size].set(lo), high=st.high.at[:hi.size].set(hi)))
 
 
 def report(name, fits, tests, env):
     print(f"\n### {name}\n| box | " + " | ".join(f"h={h} mean" for h in HORIZONS)
           + " | h=25 median / worst (w/m) |\n|---|" + "---|" * (len(HORIZONS) + 1))
-    for label, fs, clip in (("training range widened (clip 1.0)", fits, 1.0),
-                            ("training range (clip 0)", fits, 0.0),
-                            ("system limits", [within_limits(f, env) for f in fits], 0.0)):
-        v = np.array([[f.nmse(o, a, horizons=HORIZONS, clip=clip)[h] for h in HORIZONS]
-                      for f, (o, a) in zip(fs, tests, strict=True)])
+    limits = hp.envs.limits(env, "trig")
+    for label, kw in (("training range widened (clip 1.0)", {}),
+                      ("training range (clip 0)", {"clip": 0.0}),
+                      ("system limits", {"bounds": limits})):
+        v = np.array([[f.nmse(o, a, horizons=HORIZONS, **kw)[h] for h in HORIZONS]
+                      for f, (o, a) in zip(fits, tests, strict=True)])
         last = v[:, -1]
         print(f"| {label} | " + " | ".join(f"{m:.2g}" for m in v.mean(0))
               + f" | {np.median(last):.2g} / {last.max():.2g} "

@@ -255,6 +255,27 @@ def test_exploration_data_conventions(pendulum_data):
     assert data.meta["dt"] == 0.01 and data.meta["observation"] == "joint"
 
 
+@pytest.mark.parametrize("system", [pendulum, cartpole, ball], ids=lambda m: m.NAME)
+def test_the_deterministic_step_stays_within_the_limits(system):
+    """``limits``: a box per observation space that every state after a step lies in (the
+    pendulum's and cart-pole's velocity clips are reached, so the box is tight there)."""
+    params = system.Params()
+    key = jax.random.key(0)
+    x = jax.vmap(lambda k: system.reset(k, params))(jax.random.split(key, 2000))
+    x = x * 1.5  # past the resets' ranges: the clips must act
+    u = jax.random.uniform(key, (2000, system.ACT_DIM), minval=-10.0, maxval=10.0)
+    nxt = jax.vmap(system.step, (None, 0, 0))(params, x, u)
+    for observation, dim in system.OBS_DIMS.items():
+        low, high = hybrid_ppl.envs.limits(system.NAME, observation)
+        obs = np.asarray(system.observe(nxt, observation))
+        assert low.shape == high.shape == (dim,)
+        assert np.all((obs >= low) & (obs <= high))
+        if system is not ball:  # the velocity clips: reached, so the box is not loose
+            assert np.isclose(obs[:, -1].max(), high[-1]) and np.isclose(obs[:, -1].min(), low[-1])
+    with pytest.raises(ValueError, match="observation"):
+        hybrid_ppl.envs.limits(system.NAME, "polar")
+
+
 def test_trig_observation_and_deterministic_transitions():
     params = _deterministic(cartpole.Params())
     data = random_rollouts("cartpole", seed=2, num_rollouts=4, num_steps=50,

@@ -208,6 +208,23 @@ def test_forecast_clips_to_the_training_range(switching_data):
                   & (pred[~np.isnan(pred[..., 0])] <= hi + 1e-12))
     with pytest.raises(ValueError, match="clip"):
         fit.forecast(obs, act, horizon=H, clip=-1.0)
+    # a known box on top (bounds=): the numpy rollout clipped to both boxes at every step; an
+    # infinite box changes nothing; the training range as the box is clip=0
+    mid, half = (lo + hi) / 2, (hi - lo) / 8
+    box = (mid - half, mid + half)
+    boxed = fit.forecast(obs, act, horizon=H, bounds=box)
+    for t in range(len(x) - H):
+        ref, _ = _np_rollout(p, 1, x, u, log_filt, t, H, "mode",
+                             lambda v: np.clip(np.clip(v, lo, hi), *box))
+        np.testing.assert_allclose(boxed[0, t], ref, rtol=1e-9, atol=1e-10)
+    inf = np.full(D, np.inf)
+    np.testing.assert_array_equal(fit.forecast(obs, act, horizon=H, bounds=(-inf, inf)), pred)
+    np.testing.assert_array_equal(
+        fit.forecast(obs, act, horizon=H, clip=None, bounds=(stats.low[:D], stats.high[:D])),
+        fit.forecast(obs, act, horizon=H, clip=0.0))
+    for bad in ((lo, hi[:-1]), (hi, lo), (lo * np.nan, hi), "box"):
+        with pytest.raises(ValueError, match="bounds"):
+            fit.forecast(obs, act, horizon=H, bounds=bad)
 
 
 def test_forecast_modes_differ_when_the_belief_is_mixed(switching_data):

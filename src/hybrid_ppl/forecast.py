@@ -15,6 +15,12 @@ because test states legitimately leave the training range (cart-pole: by up to 0
 in the study's data; a 10 % margin cut those and made one-step forecasts 10x worse). The
 environments clip their own states, and a forecast inside the range is unchanged.
 
+``bounds=(low, high)`` (each ``(D,)``) clips every forecast state, in addition, to a box known
+about the system, such as its state limits (:func:`hybrid_ppl.envs.limits`). A velocity that
+saturates at a limit is then forecast to saturate there too, where a rollout would otherwise run
+past it; the training range cannot stand in for it, since a dataset that never reached a limit
+would cut legitimate states (``benchmarks/bench_bounds.py``).
+
 Everything is vmapped over sequences and start indices and scanned over the horizon.
 """
 
@@ -39,8 +45,26 @@ def check_clip(clip) -> float | None:
     return None if clip is None else float(clip)
 
 
+def check_bounds(bounds, dim: int):
+    """``bounds`` validated: None, or ``(low, high)`` of shape ``(dim,)`` each, not NaN (±inf
+    allowed), ``low <= high``; returned as float arrays."""
+    if bounds is None:
+        return None
+    try:
+        low, high = (np.asarray(b, dtype=float) for b in bounds)
+    except (TypeError, ValueError):
+        raise ValueError(f"bounds: expected None or a pair (low, high) of ({dim},) arrays, "
+                         f"got {bounds!r}") from None
+    if low.shape != (dim,) or high.shape != (dim,):
+        raise ValueError(f"bounds: expected (low, high) of shape ({dim},) each (the observation "
+                         f"dimension), got {low.shape} and {high.shape}")
+    if np.isnan(low).any() or np.isnan(high).any() or np.any(low > high):
+        raise ValueError(f"bounds: expected low <= high and no NaN, got {low} and {high}")
+    return jnp.asarray(low), jnp.asarray(high)
+
+
 def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
-             clip: float | None):
+             clip: float | None, bounds=None):
     """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D); each
     step is :meth:`RARHMM.step` (its noise covariance unused)."""
 
@@ -54,6 +78,8 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
             b = b @ jnp.exp(log_T)
             x = b @ means
         x = input_stats.bound(x, clip)
+        if bounds is not None:
+            x = jnp.clip(x, *bounds)
         return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
 
     z0 = jnp.argmax(log_belief)
@@ -63,8 +89,9 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
 
 @partial(jax.jit, static_argnames=("spec", "horizon", "mode", "clip"))
 def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "mode",
-                    clip: float | None = 1.0):
-    """Forecasts ``(N, T, H, D)``: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t.
+                    clip: float | None = 1.0, bounds=None):
+    """Forecasts ``(N, T, H, D)``: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t
+    (``bounds``: None or ``(low, high)``, see :func:`check_bounds`).
 
     Entries whose start precedes the first conditionable step (t < L-1) or whose target lies
     past the sequence end are NaN.
@@ -77,7 +104,7 @@ def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
     fut = d.act[:, idx]  # (N, T, H, U)
     roll = jax.vmap(jax.vmap(lambda h, b, u: _rollout(spec, params, d.input_stats, h, b, u,
-                                                      mode, clip)))
+                                                      mode, clip, bounds)))
     pred = roll(hist, log_filt, fut)
     t = jnp.arange(T)[:, None]
     ok = (t >= L - 1) & (t + 1 + jnp.arange(H)[None, :] <= d.lengths[:, None, None] - 1)

@@ -60,6 +60,13 @@ def reset(key: jax.Array, params: Params, init: str = "global") -> jax.Array:
                               maxval=jnp.array([10.0, 2.0]))
 
 
+def limits(params: Params, observation: str = "joint") -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` of the observation: none (the ball's states are not clipped)."""
+    if observation != "joint":
+        raise ValueError(f"observation must be one of {sorted(OBS_DIMS)}, got {observation!r}")
+    return np.full(2, -np.inf), np.full(2, np.inf)
+
+
 def observe(state: jax.Array, observation: str = "joint") -> jax.Array:
     """``(..., 2) -> (..., 2)``: the state itself."""
     if observation != "joint":

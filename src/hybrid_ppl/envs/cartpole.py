@@ -84,6 +84,19 @@ def reset(key: jax.Array, params: Params, init: str = "global") -> jax.Array:
     return jax.random.uniform(key, (STATE_DIM,), minval=low, maxval=high)
 
 
+def limits(params: Params, observation: str = "joint") -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` of the observation: the state clip ``±x_max``, ``±xdot_max``,
+    ``±thdot_max``, the angle in ``[-pi, pi]`` (joint) or ``cos``, ``sin`` in ``[-1, 1]``."""
+    p = params
+    if observation == "joint":
+        high = np.array([p.x_max, np.pi, p.xdot_max, p.thdot_max])
+    elif observation == "trig":
+        high = np.array([p.x_max, 1.0, 1.0, p.xdot_max, p.thdot_max])
+    else:
+        raise ValueError(f"observation must be one of {sorted(OBS_DIMS)}, got {observation!r}")
+    return -high, high
+
+
 def observe(state: jax.Array, observation: str = "joint") -> jax.Array:
     """``(..., 4) -> (..., 4)`` joint or ``(..., 5)`` trig."""
     x, th, xdot, thdot = (state[..., i] for i in range(4))

@@ -71,6 +71,17 @@ def reset(key: jax.Array, params: Params, init: str = "global") -> jax.Array:
     return jax.random.uniform(key, (STATE_DIM,), minval=low, maxval=high)
 
 
+def limits(params: Params, observation: str = "joint") -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` of the observation: the angle in ``[-pi, pi]`` (joint) or ``cos``, ``sin``
+    in ``[-1, 1]`` (trig), the speed at its clip ``±max_speed``."""
+    v = params.max_speed
+    if observation == "joint":
+        return np.array([-np.pi, -v]), np.array([np.pi, v])
+    if observation == "trig":
+        return np.array([-1.0, -1.0, -v]), np.array([1.0, 1.0, v])
+    raise ValueError(f"observation must be one of {sorted(OBS_DIMS)}, got {observation!r}")
+
+
 def observe(state: jax.Array, observation: str = "joint") -> jax.Array:
     """``(..., 2) -> (..., 2)`` joint or ``(..., 3)`` trig."""
     th, thdot = state[..., 0], state[..., 1]

@@ -60,18 +60,18 @@ class Ensemble:
         return logsumexp(ll, axis=0) - np.log(len(self.members))
 
     def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
-                 clip: float | None = 1.0):
+                 clip: float | None = 1.0, bounds=None):
         """(N, T, H, D): the mean of the members' :meth:`FitResult.forecast`."""
-        return np.mean([m.forecast(obs, act, horizon, mode, lengths, clip)
+        return np.mean([m.forecast(obs, act, horizon, mode, lengths, clip, bounds)
                         for m in self.members], axis=0)
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
-             clip: float | None = 1.0):
+             clip: float | None = 1.0, bounds=None):
         """Protocol NMSE of the mean forecast, averaged over sequences: ``{h: value}``."""
         horizons = _forecast.check_horizons(horizons)
         spec = self.members[0].spec
         b = spec.batch(obs, act, lengths)  # the targets; each member builds its own design
-        pred = self.forecast(obs, act, max(horizons), mode, lengths, clip)
+        pred = self.forecast(obs, act, max(horizons), mode, lengths, clip, bounds)
         return _forecast.mean_nmse(b.obs, pred, b.lengths, horizons, spec.dynamics.lags - 1)
 
 

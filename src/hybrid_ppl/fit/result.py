@@ -120,16 +120,19 @@ class FitResult:
 
     # ---- forecasting -----------------------------------------------------------------------
     def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
-                 clip: float | None = 1.0):
+                 clip: float | None = 1.0, bounds=None):
         """(N, T, H, D) forecasts; ``[n, t, h-1]`` predicts ``x_{t+h}`` from the belief at t
         (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean". ``clip``: forecast
-        states stay in the training range widened by this fraction of it (None: unbounded)."""
-        return self._forecast(self._design(obs, act, lengths), horizon, mode, clip)
+        states stay in the training range widened by this fraction of it (None: unbounded).
+        ``bounds``: ``(low (D,), high (D,))``, a box known about the system that forecast
+        states stay in as well (e.g. :func:`hybrid_ppl.envs.limits`; None: none)."""
+        return self._forecast(self._design(obs, act, lengths), horizon, mode, clip, bounds)
 
-    def _forecast(self, d, horizon, mode, clip):
+    def _forecast(self, d, horizon, mode, clip, bounds=None):
         if mode not in ("mode", "mean"):
             raise ValueError(f"mode: expected 'mode' or 'mean', got {mode!r}")
         clip = _forecast.check_clip(clip)
+        bounds = _forecast.check_bounds(bounds, self.spec.obs_dim)
         if not is_int(horizon, 1):
             raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
         first = self.spec.dynamics.lags - 1  # the first start a forecast can condition on
@@ -139,14 +142,15 @@ class FitResult:
                              f"sequences of at most {longest} steps (lags "
                              f"{self.spec.dynamics.lags})")
         return np.asarray(_forecast.forecast_design(self.spec, self.params, d, int(horizon), mode,
-                                                    clip))
+                                                    clip, bounds))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
-             clip: float | None = 1.0):
-        """Protocol NMSE averaged over sequences: ``{h: value}`` (``clip`` as :meth:`forecast`)."""
+             clip: float | None = 1.0, bounds=None):
+        """Protocol NMSE averaged over sequences: ``{h: value}`` (``clip``, ``bounds`` as
+        :meth:`forecast`)."""
         horizons = _forecast.check_horizons(horizons)
         d = self._design(obs, act, lengths)
-        pred = self._forecast(d, max(horizons), mode, clip)
+        pred = self._forecast(d, max(horizons), mode, clip, bounds)
         return _forecast.mean_nmse(d.obs, pred, d.lengths, horizons, self.spec.dynamics.lags - 1)
 
     # ---- generation ------------------------------------------------------------------------
