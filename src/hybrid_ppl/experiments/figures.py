@@ -89,15 +89,13 @@ def write_all(directory, test: str = "test") -> list[Path]:
 def _label(e: dict, task: str) -> str:
     """``"FNN (64)"``; the GP has one configuration, no size. A dagger marks an entry whose
     forecasts were scored unbounded (stored before forecast clipping), a double dagger one
-    scored with another bound than its task's (:func:`_stale`)."""
+    scored with another bound than its task's (:func:`sysid.stale`)."""
     name = e["model"] if e["model"] == "GP" else f"{e['model']} ({e['size']})"
-    return name + ("" if "clip" in e else " †") + (" ‡" if _stale(e, task) else "")
+    return name + ("" if "clip" in e else " †") + (" ‡" if _rebounded(e, task) else "")
 
 
-def _stale(e: dict, task: str) -> bool:
-    """Scored with another forecast bound than the task's current ``clip`` (the next run of
-    the study recomputes it)."""
-    return "clip" in e and e["clip"] != sysid.TASKS[task].clip
+def _rebounded(e: dict, task: str) -> bool:
+    return "clip" in e and sysid.stale(e, task)
 
 
 def _fmt(x) -> str:
@@ -149,7 +147,7 @@ def table(results: dict) -> str:
         lines.append("")
     if any("clip" not in e for r in results.values() for e in r["entries"].values()):
         lines.append("† scored before forecast clipping (unbounded forecasts).")
-    if any(_stale(e, t) for t, r in results.items() for e in r["entries"].values()):
+    if any(_rebounded(e, t) for t, r in results.items() for e in r["entries"].values()):
         lines.append("‡ scored with another forecast bound (`clip`) than the task's current one "
                      "(docs/protocol.md); the next run of the study recomputes it.")
     return "\n".join(lines)

@@ -151,6 +151,12 @@ def scored_tests(entry: dict) -> list[str]:
     return [k for k in entry if k == "test" or k[:4] == "test" and k[4:].isdigit()]
 
 
+def stale(entry: dict, task: str) -> bool:
+    """Scored with another forecast bound than the task's :attr:`Task.clip` (or before the
+    bound existed): the next run recomputes it."""
+    return entry.get("clip") != TASKS[task].clip
+
+
 def simulator(task: str, protocol: Protocol, test=None) -> dict:
     """``{key: {h: NMSE}}`` (keys of :func:`evaluations`) of the noise-free simulator on the
     test set: from every test step's true state, the system's deterministic ``step`` with the
@@ -357,7 +363,7 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
         # stored, scored on every test of the protocol with the task's forecast bound, and (an
         # ensemble's) with its members
         done = (stored is not None and all(k in stored for k in evaluations(t, protocol))
-                and stored.get("clip") == TASKS[t].clip
+                and not stale(stored, t)
                 and stored.get("members", protocol.members) == protocol.members)
         if done and not redo:
             if bar is not None:
