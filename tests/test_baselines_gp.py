@@ -162,6 +162,25 @@ def test_forecast_states_stay_in_the_training_range(data, fitted):
     assert not np.allclose(pred, fitted.forecast(3 * obs, act, 2), equal_nan=True)
 
 
+def test_bounds_clip_every_forecast_state(data, fitted):
+    """``bounds`` (a box inside the training range here, so the range's own clip is inactive):
+    the forecast is the one-step mean clipped to the box at every step."""
+    _, (obs, act) = data
+    x = data[0][0].reshape(-1, D)
+    lo, hi = x.min(0), x.max(0)
+    box = (lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo))
+    pred = fitted.forecast(obs, act, 2, bounds=box)
+    starts = slice(0, T - 2)
+    x0, u0, u1 = (a[:, starts].reshape(-1, a.shape[-1]) for a in (obs, act, act[:, 1:]))
+    one = np.clip(fitted.predict(x0, u0), *box)
+    np.testing.assert_allclose(pred[:, starts, 0].reshape(-1, D), one, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(pred[:, starts, 1].reshape(-1, D),
+                               np.clip(fitted.predict(one, u1), *box), rtol=1e-10, atol=1e-12)
+    assert fitted.nmse(obs, act, [2], bounds=box)[2] > fitted.nmse(obs, act, [2])[2]
+    with pytest.raises(ValueError, match="bounds"):
+        fitted.forecast(obs, act, 2, bounds=(hi, lo))
+
+
 def test_fit_many_fits_each_split_alone(data, fitted):
     both = SPEC.fit_many(list(data))
     alone = [fitted, SPEC.fit(*data[1])]

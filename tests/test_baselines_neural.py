@@ -81,6 +81,32 @@ def test_forecasts_stay_near_the_training_range(fnn_fit, recurrent_fits):
         assert np.any(np.abs(free.forecast(obs, act, 3)[:, :5]) > np.abs(hi - lo).max() * 2)
 
 
+def test_bounds_clip_every_forecast_state(fnn_fit, recurrent_fits):
+    """``bounds`` clips every fed-back state to a known box on top of the training range: the
+    FNN's forecast is its one-step map clipped to the box at every step; an infinite box
+    changes nothing; a malformed one is a ValueError naming it."""
+    obs, act = linear_data(8, n=2, t=12)
+    lo, hi = fnn_fit.norm.lo, fnn_fit.norm.hi
+    box = (lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo))
+    pred = fnn_fit.forecast(obs, act, 3, bounds=box)
+    x1 = np.clip(mlp_step(fnn_fit, obs[:, :-1], act[:, :-1]), *box)
+    np.testing.assert_allclose(pred[:, :-1, 0], x1, rtol=1e-4, atol=1e-5)
+    x2 = np.clip(mlp_step(fnn_fit, x1[:, :-1], act[:, 1:-1]), *box)
+    np.testing.assert_allclose(pred[:, :-2, 1], x2, rtol=1e-4, atol=1e-5)
+    inf = (np.full(D, -np.inf), np.full(D, np.inf))
+    for fit in (fnn_fit, *recurrent_fits):
+        free = fit.forecast(obs, act, 3)
+        np.testing.assert_array_equal(fit.forecast(obs, act, 3, bounds=inf), free)
+        boxed = fit.forecast(obs, act, 3, bounds=box)[:, :-3]
+        assert np.all((boxed >= box[0]) & (boxed <= box[1]))
+        assert not np.allclose(boxed, free[:, :-3])
+        assert fit.nmse(obs, act, [2], bounds=box)[2] != fit.nmse(obs, act, [2])[2]
+    with pytest.raises(ValueError, match="bounds"):
+        fnn_fit.forecast(obs, act, 3, bounds=(hi, lo))
+    with pytest.raises(ValueError, match="bounds"):
+        fnn_fit.nmse(obs, act, [1], bounds=(lo[:2], hi[:2]))
+
+
 def test_nan_exactly_past_the_end(fnn_fit, recurrent_fits):
     obs, act = linear_data(9, n=2, t=10)
     t, h = np.meshgrid(np.arange(10), np.arange(1, 5), indexing="ij")

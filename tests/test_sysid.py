@@ -12,6 +12,7 @@ from hybrid_ppl.experiments import figures, sysid
 TINY = sysid.Protocol(num_pool=4, num_per_split=2, num_splits=2, num_test=2, em_iters=3,
                       members=2, grids={"rarhmm": (2,), "arhmm": (2,), "ensemble": (2,)})
 TASK = "pendulum-trig"
+BOUNDS = {"clip": sysid.TASKS[TASK].clip, "bounds": sysid.TASKS[TASK].bounds()}
 
 
 @pytest.fixture(scope="module")
@@ -44,13 +45,13 @@ def test_files_and_numbers(study):
 
 def test_the_study_is_the_library_fit(study):
     """An entry's numbers are those of fitting one split with the library directly, its
-    forecasts bounded by the task's ``clip``."""
+    forecasts bounded by the task's ``clip`` and its system's limits."""
     _, results = study
     pool, test, idx = sysid.task_data(TASK, TINY)
     spec = sysid.family("arhmm", 2, TASK, 3, 1, TINY).spec
     fit = spec.fit(pool.obs[idx[1]], pool.act[idx[1]], num_iters=TINY.em_iters, progress=False,
                    seed=TINY.fit_seed)
-    direct = fit.nmse(test.obs, test.act, horizons=[1, 25], clip=sysid.TASKS[TASK].clip)
+    direct = fit.nmse(test.obs, test.act, horizons=[1, 25], **BOUNDS)
     e = results[TASK]["entries"]["arhmm/2"]["test"]
     assert e["1"]["values"][1] == pytest.approx(direct[1], rel=1e-6)
     assert e["25"]["values"][1] == pytest.approx(direct[25], rel=1e-6)
@@ -76,8 +77,8 @@ def test_the_ensemble_is_the_library_ensemble(study):
     spec = sysid.family("ensemble", 2, TASK, 3, 1, TINY).em.spec
     ens = hp.fit_ensemble(spec, pool.obs[idx[0]], pool.act[idx[0]], members=TINY.members,
                           seed=TINY.fit_seed, num_iters=TINY.em_iters, progress=False)
-    direct = ens.nmse(test.obs, test.act, horizons=[1, 25], clip=sysid.TASKS[TASK].clip)
-    first = ens.members[0].nmse(test.obs, test.act, horizons=[25], clip=sysid.TASKS[TASK].clip)
+    direct = ens.nmse(test.obs, test.act, horizons=[1, 25], **BOUNDS)
+    first = ens.members[0].nmse(test.obs, test.act, horizons=[25], **BOUNDS)
     entries = results[TASK]["entries"]
     assert entries["ensemble/2"]["test"]["25"]["values"][0] == pytest.approx(direct[25], rel=1e-6)
     assert entries["ensemble/2"]["test"]["1"]["values"][0] == pytest.approx(direct[1], rel=1e-6)
@@ -162,6 +163,9 @@ def test_figures_and_table(study):
     stale["entries"]["arhmm/2"]["clip"] = 0.0
     md = figures.table({TASK: stale})
     assert "| AR-HMM (2) ‡ |" in md and "| rAR-HMM (2) |" in md and "\n‡ scored with" in md
+    assert sysid.TASKS[TASK].limits  # stored before the system's limits bounded the forecasts
+    del stale["entries"]["rarhmm/2"]["limits"]
+    assert "| rAR-HMM (2) ‡ |" in figures.table({TASK: stale})
 
 
 def test_the_simulator_floor_is_the_process_noise(study):

@@ -154,17 +154,19 @@ def posterior_mean(post: Posterior, x, u, chunk: int = 64) -> jax.Array:
 
 @partial(jax.jit, static_argnames=("horizon", "clip"))
 def forecast_posterior(post: Posterior, obs, act, horizon: int,
-                       clip: float | None = 1.0) -> jax.Array:
+                       clip: float | None = 1.0, bounds=None) -> jax.Array:
     """``(N, T, H, D)``: ``[n, t, h-1]`` applies the mean h times from ``obs[n, t]`` with the true
     ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. All N*T starts at once. Every forecast
     state is clipped to the training observations' range widened by ``clip`` of it on each
-    side (None: unbounded), as the other models' forecasts."""
+    side (None: unbounded), and to ``bounds`` (None or ``(low (D,), high (D,))``), as the
+    other models' forecasts."""
     N, T, D = obs.shape
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(horizon)[None, :], 0, T - 1)  # (T, H)
     fut = act[:, idx].reshape(N * T, horizon, -1).swapaxes(0, 1)  # (H, N*T, U)
 
     def step(x, u):
         x = bounded(posterior_mean(post, x, u), post.low, post.high, clip)
+        x = x if bounds is None else jnp.clip(x, *bounds)
         return x, x
 
     _, xs = jax.lax.scan(step, obs.reshape(N * T, D), fut)  # (H, N*T, D)
@@ -366,9 +368,11 @@ class FittedGP:
                              f" got {x.shape} and {u.shape}")
         return np.asarray(_posterior_mean(self.posterior, jnp.asarray(x), jnp.asarray(u)))
 
-    def forecast(self, obs, act, horizon: int = 1) -> np.ndarray:
+    def forecast(self, obs, act, horizon: int = 1, bounds=None) -> np.ndarray:
         """``(N, T, H, D)``; ``[n, t, h-1]`` predicts ``x_{t+h}`` from ``obs[n, t]`` fed the
-        true ``act[n, t : t+h]``; NaN where ``t + h > T - 1``."""
+        true ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. ``bounds``: None or ``(low (D,),
+        high (D,))``, a box every forecast state is clipped to besides the training range (as
+        :meth:`hybrid_ppl.FitResult.forecast`)."""
         require_x64()
         obs, act = _check_pair(obs, act, dims=(self.obs_dim, self.act_dim))
         if not is_int(horizon, 1):
@@ -376,18 +380,20 @@ class FittedGP:
         if horizon > obs.shape[1] - 1:
             raise ValueError(f"horizon: {horizon} steps ahead leaves no forecast target in "
                              f"sequences of {obs.shape[1]} steps")
+        bounds = _forecast.check_bounds(bounds, self.obs_dim)
         m = self.spec.clip_margin
         return np.asarray(forecast_posterior(self.posterior, jnp.asarray(obs), jnp.asarray(act),
-                                             int(horizon), None if m is None else float(m)))
+                                             int(horizon), None if m is None else float(m),
+                                             bounds))
 
-    def nmse(self, obs, act, horizons=(1,)) -> dict:
+    def nmse(self, obs, act, horizons=(1,), bounds=None) -> dict:
         """Protocol NMSE averaged over sequences, ``{h: value}`` (as
         :meth:`hybrid_ppl.FitResult.nmse`, every start from t = 0)."""
         horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
         if not horizons or not all(is_int(h, 1) for h in horizons):
             raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
         horizons = [int(h) for h in horizons]
-        pred = self.forecast(obs, act, max(horizons))
+        pred = self.forecast(obs, act, max(horizons), bounds)
         obs = np.asarray(obs, dtype=np.float64)
         per_seq = _forecast.nmse(obs, pred, np.full(obs.shape[0], obs.shape[1]), horizons,
                                  first_start=0)

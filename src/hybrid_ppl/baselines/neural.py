@@ -159,9 +159,11 @@ def _next(target: str, norm: _Norm, x, y):
     return x + y if target == "delta" else y
 
 
-def _clip(spec, norm: _Norm, x):
-    """``x`` kept near the training range (:func:`hybrid_ppl.data.bounded`)."""
-    return bounded(x, norm.lo, norm.hi, spec.clip_margin)
+def _clip(spec, norm: _Norm, x, bounds=None):
+    """``x`` kept near the training range (:func:`hybrid_ppl.data.bounded`) and inside
+    ``bounds`` (None or ``(low, high)``, :func:`hybrid_ppl.forecast.check_bounds`)."""
+    x = bounded(x, norm.lo, norm.hi, spec.clip_margin)
+    return x if bounds is None else jnp.clip(x, *bounds)
 
 
 # ---- specs ---------------------------------------------------------------------------------
@@ -467,12 +469,13 @@ def _mask_past_end(pred):
 
 
 @partial(jax.jit, static_argnames=("spec", "horizon"))
-def _forecast_fnn(spec: FNN, params, norm: _Norm, obs, act, horizon: int):
+def _forecast_fnn(spec: FNN, params, norm: _Norm, obs, act, horizon: int, bounds=None):
     """Iterate the one-step map from every true ``x_t``: ``(N, T, H, D)``."""
     net = spec._module(obs.shape[-1])
 
     def step(x, u):
-        x = _clip(spec, norm, _next(spec.target, norm, x, net.apply(params, _inputs(norm, x, u))))
+        y = net.apply(params, _inputs(norm, x, u))
+        x = _clip(spec, norm, _next(spec.target, norm, x, y), bounds)
         return x, x
 
     _, pred = jax.lax.scan(step, obs, _future_actions(act, 0, horizon))  # (H, N, T, D)
@@ -480,14 +483,15 @@ def _forecast_fnn(spec: FNN, params, norm: _Norm, obs, act, horizon: int):
 
 
 @partial(jax.jit, static_argnames=("spec", "horizon"))
-def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon: int):
+def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon: int,
+                        bounds=None):
     """Filter over the observed sequence, then roll out from every start: ``(N, T, H, D)``."""
     N, T, D = obs.shape
     net = spec._module(D)
 
     def filt(c, xu):
         c, y = net.apply(params, c, _inputs(norm, *xu))
-        return c, (c, _clip(spec, norm, _next(spec.target, norm, xu[0], y)))
+        return c, (c, _clip(spec, norm, _next(spec.target, norm, xu[0], y), bounds))
 
     xs = (jnp.moveaxis(obs, 1, 0), jnp.moveaxis(act, 1, 0))
     _, (carry, first) = jax.lax.scan(filt, spec._carry((N,)), xs)  # (T, N, ...), (T, N, D)
@@ -497,7 +501,7 @@ def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon
     def step(cx, u):
         c, x = cx
         c, y = net.apply(params, c, _inputs(norm, x, u))
-        x = _clip(spec, norm, _next(spec.target, norm, x, y))
+        x = _clip(spec, norm, _next(spec.target, norm, x, y), bounds)
         return (c, x), x
 
     _, rest = jax.lax.scan(step, (carry, first), _future_actions(act, 1, horizon - 1))
@@ -523,28 +527,33 @@ class NeuralFit:
         """Number of trainable parameters."""
         return int(sum(np.size(a) for a in jax.tree.leaves(self.params)))
 
-    def forecast(self, obs, act=None, horizon: int = 1) -> np.ndarray:
+    def forecast(self, obs, act=None, horizon: int = 1, bounds=None) -> np.ndarray:
         """``(N, T, H, D)`` forecasts: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t with
         the true ``u_t .. u_{t+h-1}``; NaN where ``t + h > T - 1``. ``act`` may be None when
-        the fit has no inputs."""
+        the fit has no inputs. ``bounds``: None or ``(low (D,), high (D,))``, a box every
+        forecast state is clipped to besides the training range (as
+        :meth:`hybrid_ppl.FitResult.forecast`)."""
         require_x64()
         if not is_int(horizon, 1):
             raise ValueError(f"horizon: expected a positive int, got {horizon!r}")
         obs, act = _check_pair(obs, act, self.obs_dim, self.act_dim)
+        bounds = _forecast.check_bounds(bounds, self.obs_dim)
         dt = self.spec._dtype
+        if bounds is not None:
+            bounds = tuple(b.astype(dt) for b in bounds)
         f = _forecast_fnn if isinstance(self.spec, FNN) else _forecast_recurrent
         pred = f(self.spec, self.params, self.norm, jnp.asarray(obs, dt), jnp.asarray(act, dt),
-                 int(horizon))
+                 int(horizon), bounds)
         return np.asarray(pred, dtype=np.float64)
 
-    def nmse(self, obs, act=None, horizons=(1,)) -> dict:
+    def nmse(self, obs, act=None, horizons=(1,), bounds=None) -> dict:
         """Protocol NMSE averaged over sequences: ``{h: value}``."""
         horizons = list(np.atleast_1d(np.asarray(horizons, dtype=object)))
         if not horizons or not all(is_int(h, 1) for h in horizons):
             raise ValueError(f"horizons: expected positive integers, got {horizons!r}")
         horizons = [int(h) for h in horizons]
         obs, act = _check_pair(obs, act, self.obs_dim, self.act_dim)
-        pred = self.forecast(obs, act, max(horizons))
+        pred = self.forecast(obs, act, max(horizons), bounds)
         N, T = obs.shape[:2]
         per_seq = _forecast.nmse(obs, pred, np.full(N, T), horizons, first_start=0)
         return dict(zip(horizons, np.nanmean(per_seq, 0).tolist(), strict=True))

@@ -148,6 +148,6 @@ def table(results: dict) -> str:
     if any("clip" not in e for r in results.values() for e in r["entries"].values()):
         lines.append("† scored before forecast clipping (unbounded forecasts).")
     if any(_rebounded(e, t) for t, r in results.items() for e in r["entries"].values()):
-        lines.append("‡ scored with another forecast bound (`clip`) than the task's current one "
+        lines.append("‡ scored with other forecast bounds (`clip`, `limits`) than the task's "
                      "(docs/protocol.md); the next run of the study recomputes it.")
     return "\n".join(lines)

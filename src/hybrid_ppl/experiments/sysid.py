@@ -60,14 +60,24 @@ class Task:
     # study's splits whose data miss one of the limits (benchmarks/README.md). Stored with each
     # entry; an entry stored with another value is recomputed.
     clip: float | None = 1.0
+    # every model's forecast states also stay inside the system's state limits
+    # (hp.envs.limits: the velocity clips, cos and sin in [-1, 1]): a rollout then saturates
+    # where the system does. On in the trig spaces, where it was measured on the study's data
+    # and on independent draws (benchmarks/README.md). Stored with each entry; an entry stored
+    # with another value is recomputed.
+    limits: bool = False
+
+    def bounds(self):
+        """The forecast ``bounds`` of every model: the system's limits, or None."""
+        return envs.limits(self.env, self.observation) if self.limits else None
 
 
 TASKS = {
     "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
     "pendulum-joint": Task("pendulum", "joint", 250),
-    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0),
+    "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0, limits=True),
     "cartpole-joint": Task("cartpole", "joint", 250),
-    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0),
+    "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0, limits=True),
 }
 
 
@@ -152,9 +162,10 @@ def scored_tests(entry: dict) -> list[str]:
 
 
 def stale(entry: dict, task: str) -> bool:
-    """Scored with another forecast bound than the task's :attr:`Task.clip` (or before the
-    bound existed): the next run recomputes it."""
-    return entry.get("clip") != TASKS[task].clip
+    """Scored with other forecast bounds than the task's (:attr:`Task.clip`,
+    :attr:`Task.limits`), or before a bound existed: the next run recomputes it."""
+    t = TASKS[task]
+    return entry.get("clip") != t.clip or entry.get("limits", False) != t.limits
 
 
 def simulator(task: str, protocol: Protocol, test=None) -> dict:
@@ -272,16 +283,16 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     evals = {k: (tobs[:, :n], tact[:, :n]) for k, n in evaluations(task, protocol).items()}
     scores, eval_s = {k: [] for k in evals}, []
     hmm = isinstance(spec, EM | EnsembleEM)
-    clip = {"clip": t.clip} if hmm else {}  # the baselines' is in spec
+    bound = {"clip": t.clip} if hmm else {}  # the baselines' is in spec
     with compile_seconds() as c_eval:
         for f in fits:
             t1 = time.perf_counter()
             for k, (o, a) in evals.items():
-                scores[k].append(f.nmse(o, a, horizons=t.horizons, **clip))
+                scores[k].append(f.nmse(o, a, horizons=t.horizons, bounds=t.bounds(), **bound))
             eval_s.append(time.perf_counter() - t1)
     entry = {
         "model": LABELS[model], "key": model, "size": int(size),
-        "num_params": int(fits[0].num_params), "clip": t.clip,
+        "num_params": int(fits[0].num_params), "clip": t.clip, "limits": t.limits,
         "fit_seconds": fit_s, "fit_compile_seconds": c_fit[0],
         "eval_seconds_first": eval_s[0], "eval_compile_seconds": c_eval[0],
         "eval_seconds_median": float(np.median(eval_s[1:] if len(eval_s) > 1 else eval_s)),
@@ -309,7 +320,8 @@ def _protocol_dict(protocol: Protocol, task: str) -> dict:
     d.pop("members")  # the ensemble's, stored with each of its entries
     d["task"] = dataclasses.asdict(TASKS[task])
     d["task"].pop("shrinkage")  # a model setting, stored with each (r)AR-HMM entry
-    d["task"].pop("clip")  # an evaluation setting, stored with each entry
+    d["task"].pop("clip")  # evaluation settings, stored with each entry
+    d["task"].pop("limits")
     return json.loads(json.dumps(d))
 
 
