@@ -13,8 +13,9 @@ regimes with the study's link and shrinkage, one start.
     .venv/bin/python benchmarks/bench_bounds.py --study pendulum-trig:9 cartpole-trig:9 \\
         --draws pend-trig-9 cart-trig-9
 
-``--study TASK:K``: the study's 24 splits and test set (``sysid`` family ``quadratic``);
-``--draws NAME``: the 20 independent draws of ``bench_draws.py``.
+``--study TASK:K``: the study's 24 splits and test set (``sysid`` family ``--family``);
+``--draws NAME``: the 20 independent draws of ``bench_draws.py``. In the joint spaces the box is
+the angle's wrap ``[-pi, pi]`` and the velocity clips.
 """
 
 from __future__ import annotations
@@ -36,10 +37,10 @@ hp.enable_x64()
 HORIZONS = [1, 5, 10, 15, 20, 25]
 
 
-def report(name, fits, tests, env):
+def report(name, fits, tests, env, observation):
     print(f"\n### {name}\n| box | " + " | ".join(f"h={h} mean" for h in HORIZONS)
           + " | h=25 median / worst (w/m) |\n|---|" + "---|" * (len(HORIZONS) + 1))
-    limits = hp.envs.limits(env, "trig")
+    limits = hp.envs.limits(env, observation)
     for label, kw in (("training range widened (clip 1.0)", {}),
                       ("training range (clip 0)", {"clip": 0.0}),
                       ("system limits", {"bounds": limits})):
@@ -54,28 +55,34 @@ def report(name, fits, tests, env):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--study", nargs="*", default=[], help="TASK:K, e.g. pendulum-trig:9")
-    ap.add_argument("--draws", nargs="*", default=[], help="bench_draws settings (trig only)")
+    ap.add_argument("--draws", nargs="*", default=[], help="bench_draws settings")
+    ap.add_argument("--family", default="quadratic", choices=["quadratic", "rarhmm"],
+                    help="regimes quadratic (default) or linear in [x, u]; the shrinkage is the "
+                         "study's for the space (50 trig, 0 joint)")
     args = parse(ap)
     for item in args.study:
         task, K = item.split(":")
         t = sysid.TASKS[task]
         pool, test, idx = sysid.task_data(task, sysid.FULL)
-        spec = sysid.family("quadratic", int(K), task, pool.obs.shape[-1], pool.act.shape[-1],
+        spec = sysid.family(args.family, int(K), task, pool.obs.shape[-1], pool.act.shape[-1],
                             sysid.FULL)
         fits = spec.fit_many([(pool.obs[i], pool.act[i]) for i in idx], seed=sysid.FULL.fit_seed)
-        report(f"study {task}, quadratic K={K}, 24 splits", fits,
-               [(test.obs, test.act)] * len(fits), t.env)
+        report(f"study {task}, {args.family} K={K}, 24 splits", fits,
+               [(test.obs, test.act)] * len(fits), t.env, t.observation)
     for name in args.draws:
         env, observation, K, hidden, T, _ = SETTINGS[name]
         data = draws(env, observation, T, 20)
         D, U = data[0][0].shape[-1], data[0][1].shape[-1]
-        prior = dataclasses.replace(hp.AutoRegressive().prior, shrinkage=50.0)
+        shrinkage = 50.0 if observation == "trig" else 0.0
+        prior = dataclasses.replace(hp.AutoRegressive().prior, shrinkage=shrinkage)
         link = hp.components.Neural(hidden, num_steps=sysid.FULL.link_steps,
                                     weight_scale=sysid.FULL.link_scale)
         spec = hp.RARHMM(K, D, U, transitions=link,
-                         dynamics=hp.PolynomialAutoRegressive(lags=1, prior=prior, degree=2))
+                         dynamics=hp.PolynomialAutoRegressive(
+                             lags=1, prior=prior, degree=2 if args.family == "quadratic" else 1))
         fits = hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], progress=False)
-        report(f"draws {name}, quadratic, 20 draws", fits, [(x[2], x[3]) for x in data], env)
+        report(f"draws {name}, {args.family}, 20 draws", fits, [(x[2], x[3]) for x in data],
+               env, observation)
 
 
 if __name__ == "__main__":

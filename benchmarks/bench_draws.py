@@ -22,7 +22,8 @@ Configuration (default: the library's defaults on the PYTHONPATH):
         iterations on all 10.
     --init-min-frac / --init-floor / --init-feats: prototype initialisations (kmeans_minsize);
     --link-steps / --link-scale: the neural link's Adam steps per M-step and weight prior std;
-    --clip: the forecasts' bound (``fit.nmse(..., clip=)``).
+    --clip: the forecasts' bound (``fit.nmse(..., clip=)``); --limits: also the system's state
+        limits (``fit.nmse(..., bounds=hp.envs.limits(env, observation))``).
 """
 
 from __future__ import annotations
@@ -213,6 +214,9 @@ def main():
     ap.add_argument("--clip", type=float, default=1.0,
                     help="forecast states stay in the training range widened by this fraction "
                     "of its width (the library's default 1.0; 0: the training range itself)")
+    ap.add_argument("--limits", action="store_true",
+                    help="forecast states also stay inside the system's state limits "
+                    "(bounds=hp.envs.limits(env, observation))")
     ap.add_argument("--label", default=None)
     args = parse(ap)
     if args.init_min_frac is not None or args.init_floor or args.init_feats != "xud":
@@ -230,6 +234,8 @@ def main():
         t0 = time.perf_counter()
         data = draws(env, observation, T, args.draws)
         D, U = data[0][0].shape[-1], data[0][1].shape[-1]
+        box = {"clip": args.clip,
+               "bounds": hp.envs.limits(env, observation) if args.limits else None}
         # every fit is also scored on ALL draws' test sets pooled (5 * draws rollouts), which
         # averages out how hard one 5-rollout test set is: what is left is the fit's variability
         co = np.concatenate([x[2] for x in data])
@@ -265,9 +271,9 @@ def main():
                                   restarts=1, seed=r, progress=False)
             rows = []
             for f, (_, _, to, ta) in zip(fits, data, strict=True):
-                nm = f.nmse(to, ta, horizons=horizons, clip=args.clip)
+                nm = f.nmse(to, ta, horizons=horizons, **box)
                 ll = float(f.log_likelihood(to, ta).sum() / (to.shape[0] * to.shape[1]))
-                cnm = f.nmse(co, ca, horizons=horizons, clip=args.clip)
+                cnm = f.nmse(co, ca, horizons=horizons, **box)
                 cll = float(f.log_likelihood(co, ca).sum() / (co.shape[0] * co.shape[1]))
                 rows.append({"objective": float(f.history[-1]), "ll": ll, "c_ll": cll,
                              **{f"h{h}": float(v) for h, v in nm.items()},
@@ -275,7 +281,7 @@ def main():
             per_restart.append(rows)
             if r == 0 and args.cross:  # every fit on every draw's test set
                 H = horizons[-1]
-                M = np.array([[f.nmse(x[2], x[3], horizons=[H], clip=args.clip)[H] for x in data]
+                M = np.array([[f.nmse(x[2], x[3], horizons=[H], **box)[H] for x in data]
                               for f in fits])
                 by_test, by_fit = np.median(M, 0), np.median(M, 1)
                 print(f"cross ({name}, seed 0): h={horizons[-1]} NMSE of fit i on test set j; "
@@ -300,8 +306,8 @@ def main():
                 best = cands[int(np.argmax(scores[:, i]))][i]
                 # continue the chosen restart on all 10 sequences
                 f = hp.fit_em(spec, o, a, init=best, num_iters=args.heldback, progress=False)
-                nm = f.nmse(to, ta, horizons=horizons, clip=args.clip)
-                cnm = f.nmse(co, ca, horizons=horizons, clip=args.clip)
+                nm = f.nmse(to, ta, horizons=horizons, **box)
+                cnm = f.nmse(co, ca, horizons=horizons, **box)
                 heldback.append({
                     "objective": float(f.history[-1]),
                     "ll": float(f.log_likelihood(to, ta).sum() / (to.shape[0] * to.shape[1])),

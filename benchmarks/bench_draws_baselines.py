@@ -3,9 +3,10 @@ and the median draw are for models that are not the rAR-HMM.
 
 The draws (10 train, 5 test rollouts each) and the h = 25 mode-rollout NMSE on each draw's own
 test set are exactly those of bench_draws.py / bench_ensemble.py; the families are the
-identification study's (``sysid.family``: FNN of the given width, the exact GP; bounded forecasts
-as there), fitted on all 20 draws at once (``fit_many``). If the best families of the field are
-also far above 3x worst/median, the spread is the draws' and not the rAR-HMM's.
+identification study's (``sysid.family``: FNN of the given width, the exact GP; forecasts bounded
+as there, in the trig spaces by the system's limits too), fitted on all 20 draws at once
+(``fit_many``). If the best families of the field are also far above 3x worst/median, the spread
+is the draws' and not the rAR-HMM's.
 
     .venv/bin/python benchmarks/bench_draws_baselines.py --settings pend-trig-9 cart-trig-9 \
         pend-joint-5 --models fnn:128 fnn:512 gp:0
@@ -35,11 +36,14 @@ def run(name, model, size):
     H = horizons[-1]
     data = draws(env, observation, T, 20)
     D, U = data[0][0].shape[-1], data[0][1].shape[-1]
-    spec = sysid.family(model, size, f"{env}-{observation}", D, U, sysid.FULL)
+    task = f"{env}-{observation}"
+    spec = sysid.family(model, size, task, D, U, sysid.FULL)
     t0 = time.perf_counter()
     fits = spec.fit_many([(o, a) for o, a, _, _ in data], seed=0)
     fit_s = time.perf_counter() - t0
-    return [f.nmse(x[2], x[3], horizons=[H])[H] for f, x in zip(fits, data, strict=True)], fit_s
+    bounds = sysid.TASKS[task].bounds()
+    return [f.nmse(x[2], x[3], horizons=[H], bounds=bounds)[H]
+            for f, x in zip(fits, data, strict=True)], fit_s
 
 
 def main():

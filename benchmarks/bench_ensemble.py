@@ -43,11 +43,13 @@ def rules(fits, score):
             "mean forecast of M": score(hp.Ensemble(fits))}
 
 
-def run_draws(name, members, shrink, degree=1, link=None, clip=1.0):
+def run_draws(name, members, shrink, degree=1, link=None, clip=1.0, limits=False):
     """``degree``: of the regimes' polynomial (2: ``hp.PolynomialAutoRegressive``); ``link``:
     ``(num_steps, weight_scale)`` of the neural link (None: the library's defaults); ``clip``:
-    the forecasts' bound (``nmse(..., clip=)``)."""
+    the forecasts' bound (``nmse(..., clip=)``); ``limits``: also the system's state limits
+    (``nmse(..., bounds=hp.envs.limits(env, observation))``)."""
     env, observation, K, hidden, T, horizons = SETTINGS[name]
+    box = {"clip": clip, "bounds": hp.envs.limits(env, observation) if limits else None}
     H = horizons[-1]
     data = draws(env, observation, T, 20)
     D, U = data[0][0].shape[-1], data[0][1].shape[-1]
@@ -59,7 +61,7 @@ def run_draws(name, members, shrink, degree=1, link=None, clip=1.0):
     fits = [hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], seed=m, progress=False)
             for m in range(members)]
     rows = [rules([f[i] for f in fits],
-                  lambda g, x=x: g.nmse(x[2], x[3], horizons=[H], clip=clip)[H])
+                  lambda g, x=x: g.nmse(x[2], x[3], horizons=[H], **box)[H])
             for i, x in enumerate(data)]
     return {r: [row[r] for row in rows] for r in rows[0]}, H
 
@@ -74,7 +76,8 @@ def run_study(task, K, members, model="rarhmm"):
     fits = [spec.fit_many([(obs[i], act[i]) for i in idx], seed=protocol.fit_seed + m)
             for m in range(members)]
     rows = [rules([f[i] for f in fits],
-                  lambda g: g.nmse(tobs, tact, horizons=t.horizons, clip=t.clip))
+                  lambda g: g.nmse(tobs, tact, horizons=t.horizons, clip=t.clip,
+                                   bounds=t.bounds()))
             for i in range(len(idx))]
     return {r: {h: [row[r][h] for row in rows] for h in t.horizons} for r in rows[0]}
 
@@ -88,6 +91,8 @@ def main():
     ap.add_argument("--clip", type=float, default=1.0,
                     help="--settings: the forecasts' bound (training range widened by this "
                     "fraction of its width; 0: the range itself)")
+    ap.add_argument("--limits", action="store_true",
+                    help="--settings: forecasts also inside the system's state limits")
     ap.add_argument("--degree", type=int, default=1,
                     help="--settings: regimes polynomial of this degree in [x, u]")
     ap.add_argument("--study-link", action="store_true",
@@ -101,9 +106,10 @@ def main():
     for name in args.settings:
         t0 = time.perf_counter()
         link = (sysid.FULL.link_steps, sysid.FULL.link_scale) if args.study_link else None
-        res, H = run_draws(name, M, args.shrink, args.degree, link, args.clip)
+        res, H = run_draws(name, M, args.shrink, args.degree, link, args.clip, args.limits)
         print(f"\n### {name}, degree {args.degree}, shrinkage {args.shrink:g}, "
-              f"link {link or 'default'}, clip {args.clip:g}, h = {H}, 20 draws "
+              f"link {link or 'default'}, clip {args.clip:g}, limits {args.limits}, h = {H}, "
+              f"20 draws "
               f"({time.perf_counter() - t0:.0f} s)\n| rule | median | mean | worst (w/m) |\n"
               "|---|---|---|---|")
         for rule, v in res.items():
