@@ -36,19 +36,20 @@ DEFAULT_MODELS = {
 }
 
 
-def scores(fits, obs, act, horizons, em: bool, clip):
-    """(num_fits, len(horizons)) mode-rollout NMSE of every fit on (obs, act); ``clip``: the
-    task's forecast bound (the baselines carry theirs in their spec)."""
-    clip = {"clip": clip} if em else {}
-    rows = [f.nmse(obs, act, horizons=horizons, **clip) for f in fits]  # one forecast per fit
+def scores(fits, obs, act, horizons, em: bool, t: sysid.Task):
+    """(num_fits, len(horizons)) mode-rollout NMSE of every fit on (obs, act), bounded as in the
+    study: the task's ``clip`` (the baselines carry theirs in their spec) and limits."""
+    clip = {"clip": t.clip} if em else {}
+    rows = [f.nmse(obs, act, horizons=horizons, bounds=t.bounds(), **clip)
+            for f in fits]  # one forecast per fit
     return np.array([[r[h] for h in horizons] for r in rows])
 
 
-def oracle_nmse(fit, obs, act, h: int, clip) -> float:
+def oracle_nmse(fit, obs, act, h: int, t: sysid.Task) -> float:
     """NMSE at horizon ``h`` of a rollout that follows the regimes of the Viterbi path of the TRUE
     test data (unavailable to a forecaster): what the fit's local dynamics can do when the
-    regime choice is right. Bounded like the study's forecasts (the task's ``clip``); mean over
-    sequences, the protocol's per-sequence normalisation."""
+    regime choice is right. Bounded like the study's forecasts (the task's ``clip`` and
+    limits); mean over sequences, the protocol's per-sequence normalisation."""
     m = fit.dynamics_matrices()
     A, B, c = m["A"][:, 0], m["B"], m["c"]
     z = fit.most_likely_states(obs, act)  # z[n, t] generates x_t from x_{t-1}
@@ -60,7 +61,9 @@ def oracle_nmse(fit, obs, act, h: int, clip) -> float:
             k = z[n, j + 1:T - h + j + 1]
             x = np.einsum("sij,sj->si", A[k], x) + np.einsum("sij,sj->si", B[k],
                                                              act[n, j:T - h + j]) + c[k]
-            x = np.asarray(fit.input_stats.bound(x, clip))
+            x = np.asarray(fit.input_stats.bound(x, t.clip))
+            if t.limits:
+                x = np.clip(x, *t.bounds())
         y = obs[n, h:]
         out.append(np.sum((y - x) ** 2) / np.sum((y - y.mean(0)) ** 2))
     return float(np.mean(out))
@@ -85,14 +88,14 @@ def run_task(task: str, models, num_sets: int, horizons, num_splits: int) -> dic
         fits = spec.fit_many([(obs[i], act[i]) for i in idx[:num_splits]],
                              seed=protocol.fit_seed)
         fit_s = time.perf_counter() - t0
-        per_set = np.stack([scores(fits, o, a, horizons, em, t.clip)
+        per_set = np.stack([scores(fits, o, a, horizons, em, t)
                             for o, a in sets])  # (S, F, H)
-        train = np.array([scores([f], obs[i], act[i], horizons, em, t.clip)[0]
+        train = np.array([scores([f], obs[i], act[i], horizons, em, t)[0]
                           for f, i in zip(fits, idx[:num_splits], strict=True)])  # (F, H)
         out[m] = {"per_set": per_set.tolist(), "train": train.tolist(), "fit_seconds": fit_s}
         if em and spec.spec.dynamics.lags == 1:
             out[m]["oracle_per_set"] = [
-                [oracle_nmse(f, o, a, horizons[-1], t.clip) for f in fits]
+                [oracle_nmse(f, o, a, horizons[-1], t) for f in fits]
                 for o, a in sets]  # (S, F) at the last horizon
         print(f"  {task} {m}: fitted in {fit_s:.0f} s", flush=True)
     return out
