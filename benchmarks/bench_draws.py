@@ -51,6 +51,8 @@ SETTINGS = {  # name: (env, observation, K, hidden, num_steps, horizons)
     "cart-trig-5": ("cartpole", "trig", 5, (24,), 250, HORIZONS),
     "cart-trig-9": ("cartpole", "trig", 9, (24,), 250, HORIZONS),
     "ball-2": ("ball", "joint", 2, (16,), 150, [1, 10, 25, 50, 75, 100]),
+    "cart-joint-3": ("cartpole", "joint", 3, (24,), 250, HORIZONS),
+    "cart-joint-9": ("cartpole", "joint", 9, (24,), 250, HORIZONS),
 }
 
 
