@@ -62,9 +62,10 @@ class Task:
     clip: float | None = 1.0
     # every model's forecast states also stay inside the system's state limits
     # (hp.envs.limits: the velocity clips, cos and sin in [-1, 1]): a rollout then saturates
-    # where the system does. On in the trig spaces, where it was measured on the study's data
-    # and on independent draws (benchmarks/README.md). Stored with each entry; an entry stored
-    # with another value is recomputed.
+    # where the system does. On in the trig spaces, where it helped at every horizon on the
+    # study's data and on independent draws; off in the joint spaces, where the angle wraps and
+    # it cut both ways (benchmarks/README.md). Stored with each entry; an entry stored with
+    # another value is recomputed.
     limits: bool = False
 
     def bounds(self):
@@ -283,12 +284,13 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     evals = {k: (tobs[:, :n], tact[:, :n]) for k, n in evaluations(task, protocol).items()}
     scores, eval_s = {k: [] for k in evals}, []
     hmm = isinstance(spec, EM | EnsembleEM)
-    bound = {"clip": t.clip} if hmm else {}  # the baselines' is in spec
+    clip = {"clip": t.clip} if hmm else {}  # the baselines' is in spec
+    bounds = t.bounds()
     with compile_seconds() as c_eval:
         for f in fits:
             t1 = time.perf_counter()
             for k, (o, a) in evals.items():
-                scores[k].append(f.nmse(o, a, horizons=t.horizons, bounds=t.bounds(), **bound))
+                scores[k].append(f.nmse(o, a, horizons=t.horizons, bounds=bounds, **clip))
             eval_s.append(time.perf_counter() - t1)
     entry = {
         "model": LABELS[model], "key": model, "size": int(size),
