@@ -62,10 +62,11 @@ class Task:
     clip: float | None = 1.0
     # every model's forecast states also stay inside the system's state limits
     # (hp.envs.limits: the velocity clips, cos and sin in [-1, 1]): a rollout then saturates
-    # where the system does. On in the trig spaces, where it helped at every horizon on the
-    # study's data and on independent draws; off in the joint spaces, where the angle wraps and
-    # it cut both ways (benchmarks/README.md). Stored with each entry; an entry stored with
-    # another value is recomputed.
+    # where the system does. Chosen on the 20 independent draws of benchmarks/bench_bounds.py
+    # (on if the mean h = 25 NMSE falls and h = 1 does not rise): on in the trig spaces and in
+    # cart-pole joint; off in pendulum joint, where the angle wraps at +-pi rather than
+    # saturating and the box raised the error from h = 5 on (benchmarks/README.md). Stored
+    # with each entry; an entry stored with another value is recomputed.
     limits: bool = False
 
     def bounds(self):
@@ -77,7 +78,7 @@ TASKS = {
     "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
     "pendulum-joint": Task("pendulum", "joint", 250),
     "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0, limits=True),
-    "cartpole-joint": Task("cartpole", "joint", 250),
+    "cartpole-joint": Task("cartpole", "joint", 250, limits=True),
     "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0, limits=True),
 }
 
