@@ -93,7 +93,8 @@ def run_task(task: str, models, num_sets: int, horizons, num_splits: int) -> dic
         train = np.array([scores([f], obs[i], act[i], horizons, em, t)[0]
                           for f, i in zip(fits, idx[:num_splits], strict=True)])  # (F, H)
         out[m] = {"per_set": per_set.tolist(), "train": train.tolist(), "fit_seconds": fit_s}
-        if em and spec.spec.dynamics.lags == 1:
+        dyn = spec.spec.dynamics if em else None
+        if em and dyn.lags == 1 and getattr(dyn, "degree", 1) == 1:  # a linear rollout
             out[m]["oracle_per_set"] = [
                 [oracle_nmse(f, o, a, horizons[-1], t) for f in fits]
                 for o, a in sets]  # (S, F) at the last horizon
