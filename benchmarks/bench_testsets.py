@@ -29,10 +29,10 @@ hp.enable_x64()
 
 #: The study's best size per family on these tasks (results/sysid/table.md).
 DEFAULT_MODELS = {
-    "pendulum-trig": ["rarhmm:9", "arhmm:9", "fnn:128", "gp:0"],
-    "cartpole-trig": ["rarhmm:9", "arhmm:9", "fnn:512", "gp:0"],
+    "pendulum-trig": ["rarhmm:9", "quadratic:9", "arhmm:9", "fnn:128", "gp:0"],
+    "cartpole-trig": ["rarhmm:9", "quadratic:9", "arhmm:9", "fnn:512", "gp:0"],
     "pendulum-joint": ["rarhmm:5", "arhmm:7", "fnn:512", "gp:0"],
-    "cartpole-joint": ["rarhmm:3", "arhmm:9", "fnn:16", "gp:0"],
+    "cartpole-joint": ["rarhmm:7", "arhmm:9", "fnn:512", "gp:0"],
 }
 
 
