@@ -61,9 +61,7 @@ def oracle_nmse(fit, obs, act, h: int, t: sysid.Task) -> float:
             k = z[n, j + 1:T - h + j + 1]
             x = np.einsum("sij,sj->si", A[k], x) + np.einsum("sij,sj->si", B[k],
                                                              act[n, j:T - h + j]) + c[k]
-            x = np.asarray(fit.input_stats.bound(x, t.clip))
-            if t.limits:
-                x = np.clip(x, *t.bounds())
+            x = np.asarray(fit.input_stats.bound(x, t.clip, t.bounds()))
         y = obs[n, h:]
         out.append(np.sum((y - x) ** 2) / np.sum((y - y.mean(0)) ** 2))
     return float(np.mean(out))

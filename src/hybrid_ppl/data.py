@@ -34,23 +34,25 @@ class Standardization(NamedTuple):
         """``(v - loc) / scale`` for ``v (..., D+U)``."""
         return (v - self.loc) / self.scale
 
-    def bound(self, x, margin):
+    def bound(self, x, margin, box=None):
         """``x (..., D)`` in the training range of the first D columns (:func:`bounded`)."""
         D = x.shape[-1]
-        return bounded(x, self.low[:D], self.high[:D], margin)
+        return bounded(x, self.low[:D], self.high[:D], margin, box)
 
     @classmethod
     def identity(cls, dim: int) -> Standardization:
         return cls(jnp.zeros(dim), jnp.ones(dim), jnp.full(dim, -jnp.inf), jnp.full(dim, jnp.inf))
 
 
-def bounded(x, low, high, margin):
+def bounded(x, low, high, margin, box=None):
     """``x`` clipped to ``[low, high]`` widened by ``margin`` times its width on each side
-    (``margin`` None: unchanged): how every forecast in the library stays near its data."""
-    if margin is None:
-        return x
-    pad = margin * (high - low)
-    return jnp.clip(x, low - pad, high + pad)
+    (``margin`` None: not), then to ``box`` (None, or ``(low, high)`` known about the system,
+    :func:`hybrid_ppl.forecast.check_bounds`): how every forecast in the library stays near its
+    data and inside the system's limits."""
+    if margin is not None:
+        pad = margin * (high - low)
+        x = jnp.clip(x, low - pad, high + pad)
+    return x if box is None else jnp.clip(x, *box)
 
 
 def standardization(batch: Batch) -> Standardization:

@@ -77,9 +77,7 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
         else:
             b = b @ jnp.exp(log_T)
             x = b @ means
-        x = input_stats.bound(x, clip)
-        if bounds is not None:
-            x = jnp.clip(x, *bounds)
+        x = input_stats.bound(x, clip, bounds)
         return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
 
     z0 = jnp.argmax(log_belief)

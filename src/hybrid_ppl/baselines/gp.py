@@ -165,8 +165,7 @@ def forecast_posterior(post: Posterior, obs, act, horizon: int,
     fut = act[:, idx].reshape(N * T, horizon, -1).swapaxes(0, 1)  # (H, N*T, U)
 
     def step(x, u):
-        x = bounded(posterior_mean(post, x, u), post.low, post.high, clip)
-        x = x if bounds is None else jnp.clip(x, *bounds)
+        x = bounded(posterior_mean(post, x, u), post.low, post.high, clip, bounds)
         return x, x
 
     _, xs = jax.lax.scan(step, obs.reshape(N * T, D), fut)  # (H, N*T, D)

@@ -162,8 +162,7 @@ def _next(target: str, norm: _Norm, x, y):
 def _clip(spec, norm: _Norm, x, bounds=None):
     """``x`` kept near the training range (:func:`hybrid_ppl.data.bounded`) and inside
     ``bounds`` (None or ``(low, high)``, :func:`hybrid_ppl.forecast.check_bounds`)."""
-    x = bounded(x, norm.lo, norm.hi, spec.clip_margin)
-    return x if bounds is None else jnp.clip(x, *bounds)
+    return bounded(x, norm.lo, norm.hi, spec.clip_margin, bounds)
 
 
 # ---- specs ---------------------------------------------------------------------------------
