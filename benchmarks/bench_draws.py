@@ -21,7 +21,8 @@ Configuration (default: the library's defaults on the PYTHONPATH):
         sequences, the one with the best log-likelihood of the 2 held back is continued for N EM
         iterations on all 10.
     --init-min-frac / --init-floor / --init-feats: prototype initialisations (kmeans_minsize);
-    --link-steps / --link-scale: the neural link's Adam steps per M-step and weight prior std;
+    --link-steps / --link-scale / --link-lr / --link-batch: the link's Adam steps per M-step,
+        weight prior std, step size and mini-batch (0: full); --link linear: a linear link;
     --clip: the forecasts' bound (``fit.nmse(..., clip=)``); --limits: also the system's state
         limits (``fit.nmse(..., bounds=hp.envs.limits(env, observation))``).
 """
@@ -207,6 +208,11 @@ def main():
                     help="Adam steps per transition M-step (Neural num_steps)")
     ap.add_argument("--link-scale", type=float, default=None,
                     help="prior std of the link's weights (Neural weight_scale)")
+    ap.add_argument("--link", default="neural", choices=["neural", "linear"],
+                    help="the link's kind (linear: hp.components.Linear)")
+    ap.add_argument("--link-lr", type=float, default=None, help="the link's Adam step size")
+    ap.add_argument("--link-batch", type=int, default=None,
+                    help="the link's mini-batch size (0: full batch)")
     ap.add_argument("--shrink", type=float, default=None,
                     help="the dynamics prior's shrinkage (pseudo-observations of the pooled "
                          "linear fit; 0: none)")
@@ -260,8 +266,13 @@ def main():
             upd["shrinkage"] = args.shrink
         prior = replace(prior, **upd)
         link = {k: v for k, v in (("num_steps", args.link_steps),
-                                  ("weight_scale", args.link_scale)) if v is not None}
-        spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **link),
+                                  ("weight_scale", args.link_scale),
+                                  ("learning_rate", args.link_lr)) if v is not None}
+        if args.link_batch is not None:
+            link["batch_size"] = args.link_batch or None
+        trans = (hp.components.Neural(hidden, **link) if args.link == "neural"
+                 else hp.components.Linear(**link))
+        spec = hp.RARHMM(K, D, U, transitions=trans,
                          dynamics=hp.AutoRegressive(lags=1, prior=prior) if args.degree == 1
                          else hp.PolynomialAutoRegressive(lags=1, prior=prior,
                                                           degree=args.degree))
