@@ -199,9 +199,17 @@ def test_bad_input(study, tmp_path):
         cli.main(["sysid", "--task", "pendulum"])
 
 
-def test_cli_defaults():
+def test_cli_defaults(monkeypatch, tmp_path):
     args = cli._parser().parse_args(["sysid", "--quick"])
-    assert args.task == list(sysid.TASKS) and args.models == list(sysid.MODELS) and args.quick
+    assert args.task == list(sysid.TASKS) and args.models is None and args.quick
+    runs = []  # the families each command line fits
+    monkeypatch.setattr(sysid, "run", lambda tasks, models, *a, **k: runs.append(models))
+    monkeypatch.setattr(figures, "write_all", lambda out: [])
+    for argv in (["--quick"], [], ["--quick", "--models", "quadratic"]):
+        assert cli.main(["sysid", "--out", str(tmp_path), "--no-cache", *argv]) == 0
+    assert runs == [list(sysid.QUICK_MODELS), list(sysid.MODELS), ["quadratic"]]
+    assert "quadratic" not in sysid.QUICK_MODELS and {"rarhmm", "arhmm", "gp"} < set(
+        sysid.QUICK_MODELS)
 
 
 def test_cli_paper_runs_both_studies(monkeypatch):

@@ -19,9 +19,10 @@ def _parser() -> argparse.ArgumentParser:
                        "horizons, write <out>/sysid[-quick]/<task>.json/.csv, figures and "
                        "table.md. Resumes an interrupted run.")
     s.add_argument("--task", nargs="+", default=list(sysid.TASKS), choices=list(sysid.TASKS))
-    s.add_argument("--models", nargs="+", default=list(sysid.MODELS), choices=sysid.MODELS)
+    s.add_argument("--models", nargs="+", default=None, choices=sysid.MODELS,
+                   help="default: every family; with --quick, all but the quadratic ones")
     s.add_argument("--quick", action="store_true",
-                   help="3 splits, one size per family, 50 EM iterations (~9 min on 2 cores)")
+                   help="3 splits, one size per family, 50 EM iterations (~5 min on 2 cores)")
     s.add_argument("--splits", type=int, default=None, help="override the number of splits")
     s.add_argument("--out", default="results", help="results root (default: results)")
     s.add_argument("--fresh", action="store_true", help="discard stored entries and start over")
@@ -81,7 +82,8 @@ def main(argv=None) -> int:
     if args.splits is not None:
         protocol = dataclasses.replace(protocol, num_splits=args.splits)
     out = Path(args.out) / ("sysid-quick" if args.quick else "sysid")
-    sysid.run(args.task, args.models, protocol, out, progress=not args.no_progress,
+    models = args.models or list(sysid.QUICK_MODELS if args.quick else sysid.MODELS)
+    sysid.run(args.task, models, protocol, out, progress=not args.no_progress,
               fresh=args.fresh, redo=args.redo)
     for path in figures.write_all(out):
         print(path)

@@ -182,9 +182,10 @@ class HybridController:
         policy, carry0 = self.policy, self.init()
         example = (carry0.packed, np.zeros(self.spec.obs_dim))
         if self.choice == "sample":
-            example += (_KEY,)
+            example += (jax.random.key(0),)
 
-        def step(args, packed, x, key=_KEY):
+        def step(args, packed, x, key=None):
+            key = jax.random.key(0) if key is None else key  # the choice draws nothing
             carry = ControllerState(packed, carry0.layout)
             u, carry = policy(key, x, carry.t, carry, *args)
             return u, carry.packed
@@ -249,9 +250,6 @@ class HybridController:
         """The regime belief ``(K,)`` after the last step (``actions=True``: including that
         step's action)."""
         return np.exp(np.asarray(carry.packed)[..., : carry.layout[0]])
-
-
-_KEY = jax.random.key(0)
 
 
 def _hoisted_jit(fn, consts, *example):

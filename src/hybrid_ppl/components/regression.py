@@ -136,7 +136,7 @@ class GaussianRegression:
                     raise ValueError("noise_dof: a relative noise prior (noise_scale=None) "
                                      f"needs noise_dof > 1, got {self.noise_dof}")
                 continue
-            if not (value > 0 and jnp.isfinite(value)):
+            if not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name}: expected a positive finite number, got {value}")
 
     @property
