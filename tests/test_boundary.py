@@ -3,6 +3,7 @@ import of the library that leaves gymnasium alone."""
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -212,6 +213,22 @@ def test_import_does_not_import_gymnasium_and_register_does():
         print(ids)
     """)
     assert "hybrid_ppl/CartPole-v0" in out
+
+
+def test_import_leaves_the_xla_backend_alone():
+    # XLA reads XLA_FLAGS when its backend starts: importing the library (and its studies) must
+    # not start it, so flags a user sets after the import still apply. An unknown flag aborts
+    # the process at that moment.
+    env = {**os.environ, "XLA_FLAGS": "--xla_not_a_flag"}
+    code = ("import hybrid_ppl, hybrid_ppl.cli, hybrid_ppl.experiments.sysid, "
+            "hybrid_ppl.experiments.distill, hybrid_ppl.baselines.neural")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    out = subprocess.run([sys.executable, "-c", code + "; hybrid_ppl.enable_x64(); "
+                          "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0 and "xla_not_a_flag" in out.stderr  # the check can fail
 
 
 def test_gymnasium_module_prefix_registers_in_a_fresh_process():
