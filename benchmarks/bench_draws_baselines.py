@@ -1,11 +1,12 @@
 """The study's baselines on the 20 independent draws of bench_draws.py: how far apart the worst
 and the median draw are for models that are not the rAR-HMM.
 
-The draws (10 train, 5 test rollouts each) and the h = 25 mode-rollout NMSE on each draw's own
-test set are exactly those of bench_draws.py / bench_ensemble.py; the families are the
-identification study's (``sysid.family``: FNN of the given width, the exact GP; forecasts bounded
-as there, in the trig spaces by the system's limits too), fitted on all 20 draws at once
-(``fit_many``). If the best families of the field are also far above 3x worst/median, the spread
+The draws (10 train, 5 test rollouts each) and the h = 25 (ball: 100) mode-rollout NMSE on
+each draw's own test set (and the median h = 1 and h = 10) are exactly those of bench_draws.py
+and bench_ensemble.py; the families are the identification study's (``sysid.family``: FNN of
+the given width, the exact GP; forecasts bounded as there, in the trig spaces by the system's
+limits too), fitted on all 20 draws at once (``fit_many``). If the best families of the field
+are also far above 3x worst/median, the spread
 is the draws' and not the rAR-HMM's.
 
     .venv/bin/python benchmarks/bench_draws_baselines.py --settings pend-trig-9 cart-trig-9 \
@@ -42,8 +43,9 @@ def run(name, model, size):
     fits = spec.fit_many([(o, a) for o, a, _, _ in data], seed=0)
     fit_s = time.perf_counter() - t0
     bounds = sysid.TASKS[task].bounds()
-    return [f.nmse(x[2], x[3], horizons=[H], bounds=bounds)[H]
-            for f, x in zip(fits, data, strict=True)], fit_s
+    hs = (1, 10, H)  # (draws, 3): h = 1, 10 and the last horizon
+    return np.array([[f.nmse(x[2], x[3], horizons=hs, bounds=bounds)[h] for h in hs]
+                     for f, x in zip(fits, data, strict=True)]), fit_s
 
 
 def main():
@@ -53,15 +55,16 @@ def main():
     ap.add_argument("--models", nargs="+", default=["fnn:128", "fnn:512", "gp:0"],
                     help="MODEL:SIZE of the study's families, e.g. fnn:128 gp:0")
     args = parse(ap)
-    print("| setting (draws' data) | model | median | mean | worst (w/m) | fit s |\n"
-          "|---|---|---|---|---|---|")
+    print("| setting (draws' data) | model | h=1 median | h=10 median | h=25 median | mean | "
+          "worst (w/m) | fit s |\n|---|---|---|---|---|---|---|---|")
     out = {}
     for name in args.settings:
         for item in args.models:
             model, size = item.split(":")
-            v, fit_s = run(name, model, int(size))
-            v = np.asarray(v)
-            print(f"| {name} | {item} | {np.median(v):.3g} | {v.mean():.3g} | {v.max():.3g} "
+            r, fit_s = run(name, model, int(size))
+            v = r[:, -1]
+            print(f"| {name} | {item} | {np.median(r[:, 0]):.2g} | {np.median(r[:, 1]):.2g} | "
+                  f"{np.median(v):.3g} | {v.mean():.3g} | {v.max():.3g} "
                   f"({v.max() / np.median(v):.1f}x) | {fit_s:.0f} |", flush=True)
             out[f"{name}/{item}"] = v.tolist()
     if args.json:

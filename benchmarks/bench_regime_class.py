@@ -1,0 +1,69 @@
+"""Which regime class forecasts best on the 20 independent draws of bench_draws.py?
+
+Each configuration ``K:degree:shrinkage[:weight_precision]`` is the rAR-HMM with K regimes whose
+dynamics are polynomial of ``degree`` in ``[x_{t-1}, u_{t-1}]`` (1: linear), the dynamics prior's
+shrinkage to the pooled fit and its ridge strength (default 1e-6, the library's), the study's
+neural link (100 Adam steps per M-step, weight prior std 10), 100 EM iterations, one start.
+Forecasts are bounded as in the study's trig tasks (training range widened by its width, and
+the system's limits). Prints the median h = 1 and h = 10 NMSE and the median / mean / worst
+h = 25 NMSE over the draws, each scored on its own 5 test rollouts.
+
+    .venv/bin/python benchmarks/bench_regime_class.py --system cartpole --observation trig \
+        --configs 1:2:0 5:2:50 1:3:0 5:3:50 5:2:50:10
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+import hybrid_ppl as hp
+
+sys.path.insert(0, os.path.dirname(__file__))
+from bench_draws import draws, parse  # noqa: E402
+
+hp.enable_x64()
+
+
+def spec_of(config: str, D: int, U: int) -> hp.RARHMM:
+    K, degree, shrink, *wp = config.split(":")
+    prior = replace(hp.AutoRegressive().prior, shrinkage=float(shrink),
+                    weight_precision=float(wp[0]) if wp else 1e-6)
+    dyn = (hp.AutoRegressive(lags=1, prior=prior) if int(degree) == 1 else
+           hp.PolynomialAutoRegressive(lags=1, prior=prior, degree=int(degree)))
+    link = hp.components.Neural((24,), num_steps=100, weight_scale=10.0)
+    return hp.RARHMM(int(K), D, U, transitions=link, dynamics=dyn)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--system", default="cartpole", choices=["pendulum", "cartpole"])
+    ap.add_argument("--observation", default="trig", choices=["trig", "joint"])
+    ap.add_argument("--configs", nargs="+", default=["1:2:0", "5:2:50"])
+    ap.add_argument("--mode", default="mode", choices=["mode", "mean"])
+    args = parse(ap)
+    data = draws(args.system, args.observation, 250, 20)
+    box = {"clip": 1.0, "bounds": hp.envs.limits(args.system, args.observation)}
+    D, U = data[0][0].shape[-1], data[0][1].shape[-1]
+    hs = (1, 10, 25)
+    print(f"\n{args.system} {args.observation}, 20 draws, {args.mode} rollout\n"
+          "| K:degree:shrinkage[:ridge] | h=1 median | h=10 median | h=25 median | mean | "
+          "worst | s |\n|---|---|---|---|---|---|---|")
+    for config in args.configs:
+        t0 = time.perf_counter()
+        fits = hp.fit_em_many(spec_of(config, D, U), [(o, a) for o, a, _, _ in data],
+                              num_iters=100, seed=0, progress=False)
+        r = np.array([[f.nmse(te_o, te_a, horizons=hs, mode=args.mode, **box)[h] for h in hs]
+                      for f, (_, _, te_o, te_a) in zip(fits, data, strict=True)])
+        med = np.median(r, 0)
+        print(f"| {config} | {med[0]:.2g} | {med[1]:.2g} | {med[2]:.3g} | {r[:, 2].mean():.3g} "
+              f"| {r[:, 2].max():.3g} | {time.perf_counter() - t0:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
