@@ -79,22 +79,26 @@ def main():
     fit_s = time.perf_counter() - t0
     lin = linear.fit_many(data, seed=P.fit_seed)
 
-    def score(f):  # wrong regimes on 150 / T steps, h = 100 NMSE on 150 / T steps
+    def score(f):  # ((wrong regimes on 150, T steps), (h = 100 NMSE on 150, T steps))
         fc = np.asarray(f.forecast(tobs, tact, horizon=1, clip=t.clip))[:, :-1, 0]
         off = np.abs(fc - tobs[:, 1:]).max(-1) > 1e-6  # (N, T-1)
-        nm = [f.nmse(tobs[:, :n], tact[:, :n], horizons=(100,), clip=t.clip)[100]
-              for n in (150, T)]
-        return int(off[:, :149].sum()), int(off.sum()), *nm
+        nm = tuple(f.nmse(tobs[:, :n], tact[:, :n], horizons=(100,), clip=t.clip)[100]
+                   for n in (150, T))
+        return (int(off[:, :149].sum()), int(off.sum())), nm
 
-    rows = []
+    rows = []  # per split: {guard: (wrong on 150, T steps)}, {model: NMSE}, slope, band
     for s, (f, fl) in enumerate(zip(fits, lin, strict=True)):
         o = obs[idx[s]]
         v, y = o[:, :-1, 0] + dt * o[:, :-1, 1], bounces(o)
         lo, hi = v[y].max(), v[~y].min()  # the true slope's band of offsets
         a, c = max_margin(o)
-        rows.append((s, *score(f), wrong(tobs, a, c, 150), wrong(tobs, a, c, T), a, lo, hi,
-                     wrong(tobs, dt, (lo + hi) / 2, 150), wrong(tobs, dt, (lo + hi) / 2, T),
-                     *score(fl)))
+        (wf, nf), (wl, nl) = score(f), score(fl)
+        misplaced = {"the fit": wf,
+                     "the max-margin line": tuple(wrong(tobs, a, c, n) for n in (150, T)),
+                     "the true slope": tuple(wrong(tobs, dt, (lo + hi) / 2, n)
+                                             for n in (150, T)),
+                     "the linear link": wl}
+        rows.append((misplaced, {"the fit": nf, "the linear link": nl}, a, (lo, hi)))
     print(f"ball, K = 2, the study's rAR-HMM on {len(idx)} splits ({fit_s:.0f} s), "
           f"{platform.processor() or platform.machine()}; true guard h + {dt} hdot <= "
           f"{g * dt ** 2 / 2:.5f}; test: {tobs.shape[0]} x {T} steps, "
@@ -104,19 +108,19 @@ def main():
           "| max-margin line: wrong (150 / 250), slope | true slope: offset band, wrong "
           "(150 / 250) | linear link: wrong (150 / 250), h=100 NMSE (150 / 250) |")
     print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r[0]} | {r[1]} / {r[2]} | {r[3]:.2g} / {r[4]:.2g} | {r[5]} / {r[6]}, "
-              f"{r[7]:.4f} | [{r[8]:.4f}, {r[9]:.4f}], {r[10]} / {r[11]} | {r[12]} / {r[13]}, "
-              f"{r[14]:.2g} / {r[15]:.2g} |")
-    R = np.array([r[1:3] + r[5:7] + r[10:14] for r in rows])
-    zero = (R == 0).sum(0)
-    print(f"\nsplits with no wrong regime, 150 / 250 steps: the fit {zero[0]} / {zero[1]}, "
-          f"the max-margin line {zero[2]} / {zero[3]}, the true slope {zero[4]} / {zero[5]}, "
-          f"the linear link {zero[6]} / {zero[7]} (of {len(rows)}); h = 100 mean NMSE 150 / "
-          f"250 steps: the fit {np.mean([r[3] for r in rows]):.3g} / "
-          f"{np.mean([r[4] for r in rows]):.3g}, the linear link "
-          f"{np.mean([r[14] for r in rows]):.3g} / {np.mean([r[15] for r in rows]):.3g}")
-
+    for s, (w, nm, a, (lo, hi)) in enumerate(rows):
+        print(f"| {s} | {w['the fit'][0]} / {w['the fit'][1]} | {nm['the fit'][0]:.2g} / "
+              f"{nm['the fit'][1]:.2g} | {w['the max-margin line'][0]} / "
+              f"{w['the max-margin line'][1]}, {a:.4f} | [{lo:.4f}, {hi:.4f}], "
+              f"{w['the true slope'][0]} / {w['the true slope'][1]} | "
+              f"{w['the linear link'][0]} / {w['the linear link'][1]}, "
+              f"{nm['the linear link'][0]:.2g} / {nm['the linear link'][1]:.2g} |")
+    exact = {g: tuple(sum(r[0][g][i] == 0 for r in rows) for i in (0, 1)) for g in rows[0][0]}
+    mean = {m: tuple(np.mean([r[1][m][i] for r in rows]) for i in (0, 1)) for m in rows[0][1]}
+    print("\nsplits with no wrong regime, 150 / 250 steps: " + ", ".join(
+        f"{g} {z[0]} / {z[1]}" for g, z in exact.items()) + f" (of {len(rows)}); h = 100 mean "
+          "NMSE 150 / 250 steps: " + ", ".join(f"{m} {v[0]:.3g} / {v[1]:.3g}"
+                                              for m, v in mean.items()))
 
 if __name__ == "__main__":
     main()
