@@ -12,6 +12,8 @@ many test transitions are put in the wrong regime by
 - the same rAR-HMM with a linear link (``hybrid_ppl.components.Linear``; it can draw the line
   exactly, and a sharp one needs large weights: a flat weight prior, 500 full-batch Adam steps
   of 0.1),
+- the same rAR-HMM with the neural link plus a linear term (``SkipNeural`` of bench_draws.py,
+  a prototype),
 - the maximum-margin line through the split's training labels (the best any linear guard the
   data alone pin down can do; a linear program),
 - the true line with the split's intercept band's midpoint (the slope known, the offset learnt),
@@ -24,7 +26,9 @@ and the fit's h = 100 NMSE on both.
 
 from __future__ import annotations
 
+import os
 import platform
+import sys
 import time
 from dataclasses import replace
 
@@ -34,6 +38,9 @@ from scipy.optimize import linprog
 import hybrid_ppl as hp
 from hybrid_ppl.components import Linear
 from hybrid_ppl.experiments import sysid
+
+sys.path.insert(0, os.path.dirname(__file__))
+from bench_draws import SkipNeural  # noqa: E402
 
 hp.enable_x64()
 
@@ -78,6 +85,9 @@ def main():
     fits = study.fit_many(data, seed=P.fit_seed)
     fit_s = time.perf_counter() - t0
     lin = linear.fit_many(data, seed=P.fit_seed)
+    skip = replace(study, spec=replace(study.spec, transitions=SkipNeural(
+        hidden=study.spec.transitions.hidden, num_steps=P.link_steps, weight_scale=P.link_scale)))
+    skips = skip.fit_many(data, seed=P.fit_seed)
 
     def score(f):  # ((wrong regimes on 150, T steps), (h = 100 NMSE on 150, T steps))
         fc = np.asarray(f.forecast(tobs, tact, horizon=1, clip=t.clip))[:, :-1, 0]
@@ -87,18 +97,19 @@ def main():
         return (int(off[:, :149].sum()), int(off.sum())), nm
 
     rows = []  # per split: {guard: (wrong on 150, T steps)}, {model: NMSE}, slope, band
-    for s, (f, fl) in enumerate(zip(fits, lin, strict=True)):
+    for s, (f, fl, fs) in enumerate(zip(fits, lin, skips, strict=True)):
         o = obs[idx[s]]
         v, y = o[:, :-1, 0] + dt * o[:, :-1, 1], bounces(o)
         lo, hi = v[y].max(), v[~y].min()  # the true slope's band of offsets
         a, c = max_margin(o)
-        (wf, nf), (wl, nl) = score(f), score(fl)
+        (wf, nf), (wl, nl), (ws, ns) = score(f), score(fl), score(fs)
         misplaced = {"the fit": wf,
                      "the max-margin line": tuple(wrong(tobs, a, c, n) for n in (150, T)),
                      "the true slope": tuple(wrong(tobs, dt, (lo + hi) / 2, n)
                                              for n in (150, T)),
-                     "the linear link": wl}
-        rows.append((misplaced, {"the fit": nf, "the linear link": nl}, a, (lo, hi)))
+                     "the linear link": wl, "the neural + linear link": ws}
+        rows.append((misplaced, {"the fit": nf, "the linear link": nl,
+                                 "the neural + linear link": ns}, a, (lo, hi)))
     print(f"ball, K = 2, the study's rAR-HMM on {len(idx)} splits ({fit_s:.0f} s), "
           f"{platform.processor() or platform.machine()}; true guard h + {dt} hdot <= "
           f"{g * dt ** 2 / 2:.5f}; test: {tobs.shape[0]} x {T} steps, "

@@ -22,7 +22,8 @@ Configuration (default: the library's defaults on the PYTHONPATH):
         iterations on all 10.
     --init-min-frac / --init-floor / --init-feats: prototype initialisations (kmeans_minsize);
     --link-steps / --link-scale / --link-lr / --link-batch: the link's Adam steps per M-step,
-        weight prior std, step size and mini-batch (0: full); --link linear: a linear link;
+        weight prior std, step size and mini-batch (0: full); --link linear: a linear link; --link
+        skip: the neural link plus a linear term (the prototype SkipNeural);
     --clip: the forecasts' bound (``fit.nmse(..., clip=)``); --limits: also the system's state
         limits (``fit.nmse(..., bounds=hp.envs.limits(env, observation))``).
 """
@@ -34,10 +35,13 @@ import json
 import os
 import platform
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import numpyro
+import numpyro.distributions as dist
 
 import hybrid_ppl as hp
 
@@ -55,6 +59,29 @@ SETTINGS = {  # name: (env, observation, K, hidden, num_steps, horizons)
     "cart-joint-3": ("cartpole", "joint", 3, (24,), 250, HORIZONS),
     "cart-joint-9": ("cartpole", "joint", 9, (24,), 250, HORIZONS),
 }
+
+
+@dataclass(frozen=True)
+class SkipNeural(hp.Recurrent):
+    """Prototype link (``--link skip``): the neural link plus a linear term, ``g(v) = MLP(v) +
+    W v``, ``W (K, P) ~ Normal(0, skip_scale)``: linear where the data are sparse (a guard's
+    far side), bent where they are not. Subclassed through the components' contract: the
+    gradient M-step climbs the extra site's prior as it climbs the network's."""
+
+    skip_scale: float = 100.0
+
+    def sample(self, num_states: int, in_dim: int) -> dict:
+        out = super().sample(num_states, in_dim)
+        out["trans_skip"] = numpyro.sample("trans_skip", dist.Normal(0.0, self.skip_scale)
+                                           .expand([num_states, in_dim]).to_event(2))
+        return out
+
+    def init(self, key, num_states: int, in_dim: int) -> dict:
+        return super().init(key, num_states, in_dim) | {
+            "trans_skip": jnp.zeros((num_states, in_dim))}
+
+    def _g_flat(self, params, v):
+        return super()._g_flat(params, v) + v @ params["trans_skip"].T
 
 
 def kmeans_minsize(spec, d, key, num_iters=25, min_frac=None, floor=0.0, feats="xud"):
@@ -208,8 +235,9 @@ def main():
                     help="Adam steps per transition M-step (Neural num_steps)")
     ap.add_argument("--link-scale", type=float, default=None,
                     help="prior std of the link's weights (Neural weight_scale)")
-    ap.add_argument("--link", default="neural", choices=["neural", "linear"],
-                    help="the link's kind (linear: hp.components.Linear)")
+    ap.add_argument("--link", default="neural", choices=["neural", "linear", "skip"],
+                    help="the link's kind (linear: hp.components.Linear; skip: the neural "
+                    "link plus a linear term, the prototype SkipNeural)")
     ap.add_argument("--link-lr", type=float, default=None, help="the link's Adam step size")
     ap.add_argument("--link-batch", type=int, default=None,
                     help="the link's mini-batch size (0: full batch)")
@@ -270,8 +298,9 @@ def main():
                                   ("learning_rate", args.link_lr)) if v is not None}
         if args.link_batch is not None:
             link["batch_size"] = args.link_batch or None
-        trans = (hp.components.Neural(hidden, **link) if args.link == "neural"
-                 else hp.components.Linear(**link))
+        kinds = {"neural": hp.components.Neural, "skip": SkipNeural,
+                 "linear": lambda hidden, **kw: hp.components.Linear(**kw)}
+        trans = kinds[args.link](hidden=hidden, **link)
         spec = hp.RARHMM(K, D, U, transitions=trans,
                          dynamics=hp.AutoRegressive(lags=1, prior=prior) if args.degree == 1
                          else hp.PolynomialAutoRegressive(lags=1, prior=prior,
