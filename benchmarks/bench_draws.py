@@ -61,6 +61,13 @@ SETTINGS = {  # name: (env, observation, K, hidden, num_steps, horizons)
 }
 
 
+def dynamics(prior, degree: int = 1):
+    """The benchmarks' regime dynamics: linear (``degree`` 1) or polynomial in
+    ``[x_{t-1}, u_{t-1}]``, one lag, under ``prior``."""
+    return (hp.AutoRegressive(lags=1, prior=prior) if degree == 1 else
+            hp.PolynomialAutoRegressive(lags=1, prior=prior, degree=degree))
+
+
 @dataclass(frozen=True)
 class SkipNeural(hp.Recurrent):
     """Prototype link (``--link skip``): the neural link plus a linear term, ``g(v) = MLP(v) +
@@ -301,10 +308,7 @@ def main():
         kinds = {"neural": hp.components.Neural, "skip": SkipNeural,
                  "linear": lambda hidden, **kw: hp.components.Linear(**kw)}
         trans = kinds[args.link](hidden=hidden, **link)
-        spec = hp.RARHMM(K, D, U, transitions=trans,
-                         dynamics=hp.AutoRegressive(lags=1, prior=prior) if args.degree == 1
-                         else hp.PolynomialAutoRegressive(lags=1, prior=prior,
-                                                          degree=args.degree))
+        spec = hp.RARHMM(K, D, U, transitions=trans, dynamics=dynamics(prior, args.degree))
         t_data = time.perf_counter() - t0
         per_restart = []  # [r][i] -> dict
         t1 = time.perf_counter()

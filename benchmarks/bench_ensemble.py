@@ -31,7 +31,7 @@ import hybrid_ppl as hp
 from hybrid_ppl.experiments import figures, sysid
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import SETTINGS, draws, parse  # noqa: E402
+from bench_draws import SETTINGS, draws, dynamics, parse  # noqa: E402
 
 hp.enable_x64()
 
@@ -54,8 +54,7 @@ def run_draws(name, members, shrink, degree=1, link=None, clip=1.0, limits=False
     data = draws(env, observation, T, 20)
     D, U = data[0][0].shape[-1], data[0][1].shape[-1]
     prior = replace(hp.AutoRegressive().prior, shrinkage=shrink)
-    dyn = (hp.AutoRegressive(lags=1, prior=prior) if degree == 1 else
-           hp.PolynomialAutoRegressive(lags=1, prior=prior, degree=degree))
+    dyn = dynamics(prior, degree)
     kw = {} if link is None else {"num_steps": link[0], "weight_scale": link[1]}
     spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **kw), dynamics=dyn)
     fits = [hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], seed=m, progress=False)

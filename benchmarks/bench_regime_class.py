@@ -31,7 +31,7 @@ import numpy as np
 import hybrid_ppl as hp
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import draws, parse  # noqa: E402
+from bench_draws import draws, dynamics, parse  # noqa: E402
 
 hp.enable_x64()
 
@@ -72,8 +72,7 @@ def spec_of(config: str, D: int, U: int, std) -> hp.RARHMM:
         K, degree, shrink, *wp = config.split(":")
         prior = replace(hp.AutoRegressive().prior, shrinkage=float(shrink),
                         weight_precision=float(wp[0]) if wp else 1e-6)
-        dyn = (hp.AutoRegressive(lags=1, prior=prior) if int(degree) == 1 else
-               hp.PolynomialAutoRegressive(lags=1, prior=prior, degree=int(degree)))
+        dyn = dynamics(prior, int(degree))
     link = hp.components.Neural((24,), num_steps=100, weight_scale=10.0)
     return hp.RARHMM(int(K), D, U, transitions=link, dynamics=dyn)
 

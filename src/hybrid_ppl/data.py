@@ -35,7 +35,8 @@ class Standardization(NamedTuple):
         return (v - self.loc) / self.scale
 
     def bound(self, x, margin, box=None):
-        """``x (..., D)`` in the training range of the first D columns (:func:`bounded`)."""
+        """``x (..., D)`` in the training range of the first D columns, then in ``box``
+        (:func:`bounded`)."""
         D = x.shape[-1]
         return bounded(x, self.low[:D], self.high[:D], margin, box)
 
