@@ -239,3 +239,122 @@ def test_gymnasium_module_prefix_registers_in_a_fresh_process():
         assert env.spec.max_episode_steps == 150
         gymnasium.make("hybrid_ppl/CartPole-v0")  # all three are registered
     """)
+
+
+# ---- argument validation at construction and at the entry points
+C = hp.components
+
+
+@pytest.mark.parametrize(("make", "name"), [
+    (lambda: hp.AutoRegressive(lags=True), "lags"),
+    (lambda: hp.AutoRegressive(affine="no"), "affine"),
+    (lambda: hp.AutoRegressive(affine=2), "affine"),
+    (lambda: hp.AutoRegressive(prior=None), "prior"),
+    (lambda: hp.LinearFeedback(lags=True), "lags"),
+    (lambda: hp.LinearFeedback(lags=0.5), "lags"),
+    (lambda: hp.LinearFeedback(degree=1.5), "degree"),
+    (lambda: hp.LinearFeedback(degree="2"), "degree"),
+    (lambda: hp.LinearFeedback(degree=None), "degree"),
+    (lambda: hp.GaussianRegression(weight_precision=True), "weight_precision"),
+    (lambda: hp.GaussianRegression(weight_precision="1"), "weight_precision"),
+    (lambda: hp.InitialState(concentration="2"), "concentration"),
+    (lambda: hp.InitialState(concentration=float("inf")), "concentration"),
+    (lambda: hp.Stationary(concentration=None), "concentration"),
+    (lambda: hp.Stationary(concentration=float("inf")), "concentration"),
+    (lambda: C.Neural(weight_scale=True), "weight_scale"),
+    (lambda: C.Neural(weight_scale="a"), "weight_scale"),
+    (lambda: C.Neural(learning_rate=float("inf")), "learning_rate"),
+    (lambda: C.Neural(activation="Dense"), "activation"),
+    (lambda: C.Neural(activation="Module"), "activation"),
+    (lambda: C.Linear(hidden=(5,)), "hidden"),
+    (lambda: C.Linear(degree=0), "degree"),
+    (lambda: C.Polynomial(activation="tanh"), "activation"),
+])
+def test_component_settings_are_checked_at_construction(make, name):
+    with pytest.raises(ValueError, match=f"^{name}:"):
+        make()
+
+
+def test_numpy_integers_are_integers():
+    assert hp.AutoRegressive(lags=np.int64(2)).lags == 2
+    assert hp.LinearFeedback(degree=np.int64(2), lags=np.int64(1)).lags == 1
+
+
+@pytest.mark.parametrize(("kw", "role"), [
+    (dict(dynamics=C.Neural()), "dynamics"), (dict(dynamics=None), "dynamics"),
+    (dict(transitions=hp.AutoRegressive()), "transitions"),
+    (dict(controls=hp.GaussianRegression()), "controls"),
+    (dict(initial=hp.Stationary()), "initial"),
+])
+def test_a_component_in_the_wrong_role_is_refused(kw, role):
+    from hybrid_ppl.components.base import check_roles
+
+    check_roles(hp.RARHMM(2, 2, 1, controls=hp.LinearFeedback()))  # the right roles pass
+    with pytest.raises(ValueError, match=f"^{role}:"):  # at construction once model.py calls it
+        check_roles(hp.RARHMM(2, 2, 1, **kw))
+
+
+def _point(spec):
+    import jax
+
+    return hp.FitResult(spec=spec, params=spec.init_params(jax.random.key(0)),
+                        history=np.zeros(1))
+
+
+@pytest.mark.parametrize(("kw", "name"), [
+    (dict(target_accept_prob=1.5), "target_accept_prob"),
+    (dict(target_accept_prob=True), "target_accept_prob"),
+    (dict(max_tree_depth=0), "max_tree_depth"),
+    (dict(max_tree_depth=(1, 2, 3)), "max_tree_depth"),
+    (dict(max_tree_depth=True), "max_tree_depth"),
+    (dict(nuts_kwargs={"bogus": 1}), "nuts_kwargs"),
+])
+def test_nuts_settings_are_checked(kw, name):
+    obs = np.zeros((1, 10, 1))
+    with pytest.raises(ValueError, match=f"^{name}:.*{'bogus' if name == 'nuts_kwargs' else ''}"):
+        hp.ARHMM(2, 1).fit(obs, method="nuts", **kw)
+
+
+@pytest.mark.parametrize(("kw", "name"), [
+    (dict(seed=-1), "seed"), (dict(seed=True), "seed"), (dict(seed=1.5), "seed"),
+    (dict(num_steps=0), "num_steps"), (dict(num_steps=-1), "num_steps"),
+    (dict(num_steps=5.0), "num_steps"), (dict(num_sequences=0), "num_sequences"),
+    (dict(num_sequences=True), "num_sequences"),
+    (dict(act=np.full((1, 5, 1), np.nan)), "act"), (dict(act=np.full((1, 5, 1), np.inf)), "act"),
+])
+def test_sample_arguments_are_checked(kw, name):
+    args = dict(seed=0, num_steps=5, num_sequences=1, act=np.zeros((1, 5, 1))) | kw
+    with pytest.raises(ValueError, match=f"^{name}:"):
+        _point(hp.ARHMM(2, 1, 1)).sample(**args)
+
+
+def test_controller_arguments_are_checked():
+    from hybrid_ppl.control import HybridController
+
+    fit = _point(hp.ARHMM(2, 1, 1, controls=hp.LinearFeedback()))
+    for kw, name in ((dict(umax=True), "umax"), (dict(umax="1"), "umax"),
+                     (dict(actions="no"), "actions")):
+        with pytest.raises(ValueError, match=f"^{name}:"):
+            HybridController(fit, **kw)
+    for seed in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="^seed:"):
+            HybridController(fit).trace(np.zeros((1, 5, 1)), seed=seed)
+
+
+def test_fit_tol_and_ensemble_seed_are_not_booleans():
+    obs = np.random.default_rng(0).normal(size=(1, 20, 1))
+    with pytest.raises(ValueError, match="^seed:"):
+        hp.fit_ensemble(hp.ARHMM(2, 1), obs, members=1, seed=True)
+    with pytest.raises(ValueError, match="^tol:"):
+        hp.ARHMM(2, 1).fit(obs, tol=True, progress=False)
+
+
+@pytest.mark.parametrize("splits", ["0", "-3"])
+def test_cli_splits_is_a_usage_error_before_anything_is_written(tmp_path, capsys, splits):
+    from hybrid_ppl.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["sysid", "--task", "ball", "--models", "arhmm", "--splits", splits,
+              "--out", str(tmp_path / "out"), "--no-cache"])
+    assert exit_.value.code == 2 and "--splits" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

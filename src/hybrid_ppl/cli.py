@@ -9,6 +9,17 @@ import sys
 from pathlib import Path
 
 
+def _positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1 (a bad one is a usage error, before any work)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     from .experiments import distill, sysid
 
@@ -23,7 +34,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="default: every family; with --quick, all but the quadratic ones")
     s.add_argument("--quick", action="store_true",
                    help="3 splits, one size per family, 50 EM iterations (~5 min on 2 cores)")
-    s.add_argument("--splits", type=int, default=None, help="override the number of splits")
+    s.add_argument("--splits", type=_positive_int, default=None,
+                   help="override the number of splits")
     s.add_argument("--out", default="results", help="results root (default: results)")
     s.add_argument("--fresh", action="store_true", help="discard stored entries and start over")
     s.add_argument("--redo", action="store_true",

@@ -37,6 +37,7 @@ import numpy as np
 from jax.extend.core import jaxpr_as_fun
 from jax.interpreters.partial_eval import partial_eval_jaxpr_nounits
 
+from .data import is_int
 from .fit.result import FitResult
 from .model import RARHMM
 
@@ -146,10 +147,12 @@ class HybridController:
                              "(RARHMM(..., controls=LinearFeedback(...)))")
         if self.choice not in CHOICES:
             raise ValueError(f"choice: expected one of {CHOICES}, got {self.choice!r}")
+        if not isinstance(self.actions, (bool, np.bool_)):
+            raise ValueError(f"actions: expected a bool, got {self.actions!r}")
         if self.umax is not None:
-            u = np.asarray(self.umax, float)
-            if not (u.shape in ((), (self.fit.spec.act_dim,)) and np.all(u > 0)
-                    and np.all(np.isfinite(u))):
+            u = np.asarray(self.umax)  # numbers only: a bool or a string is no bound
+            if not (u.dtype.kind in "iuf" and u.shape in ((), (self.fit.spec.act_dim,))
+                    and np.all(u > 0) and np.all(np.isfinite(u))):
                 raise ValueError(f"umax: expected a positive scalar or ({self.fit.spec.act_dim},)"
                                  f" array, got {self.umax!r}")
 
@@ -242,6 +245,8 @@ class HybridController:
         obs = np.asarray(obs, float)
         if obs.ndim != 3 or obs.shape[-1] != self.spec.obs_dim or not np.all(np.isfinite(obs)):
             raise ValueError(f"obs: expected finite (N, T, {self.spec.obs_dim}), got {obs.shape}")
+        if not is_int(seed, 0):
+            raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
         keys = jax.random.split(jax.random.key(seed), obs.shape[0])
         act, z, b = _trace(self.policy, keys, jnp.asarray(obs), self.init(), *self.policy_args)
         return np.asarray(act), np.asarray(z), np.exp(np.asarray(b))

@@ -35,9 +35,11 @@ all a latent-variable M-step such as the Student-t noise's scale weights needs).
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, Literal, NamedTuple, Protocol, runtime_checkable
 
 import jax
+import numpy as np
 
 Params = dict  # {site name: array}
 
@@ -220,6 +222,31 @@ class ControlsComponent(Protocol):
     @property
     def m_step_route(self) -> str:
         """``"closed form"`` or ``"gradient (...)"``."""
+
+
+_ROLES = {"initial": (InitialStateComponent, "InitialState"),
+          "transitions": (TransitionsComponent, "Stationary, Recurrent"),
+          "dynamics": (DynamicsComponent, "AutoRegressive"),
+          "controls": (ControlsComponent, "None, LinearFeedback")}
+
+
+def check_roles(spec) -> None:
+    """Each component of ``spec`` (a :class:`~hybrid_ppl.RARHMM`) has the members of its role
+    (``controls`` may be None), or a ``ValueError`` naming the role: a component in the wrong
+    role fails here, not deep inside a fit."""
+    for role, (protocol, example) in _ROLES.items():
+        c = getattr(spec, role)
+        if not (isinstance(c, protocol) or (c is None and role == "controls")):
+            raise ValueError(f"{role}: expected {example} or another component with the "
+                             f"members of components.base.{protocol.__name__}, got "
+                             f"{type(c).__name__}")
+
+
+def is_real(value) -> bool:
+    """A finite real number (not a bool): the check behind every scale, rate and prior
+    setting of a component."""
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, bool) and math.isfinite(value))
 
 
 # ---- site dims ------------------------------------------------------------------------------

@@ -11,7 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
+import numpy as np
 
+from ..data import is_int
 from .base import register_site_dims
 from .features import monomials
 from .regression import GaussianRegression, m_step_route
@@ -35,8 +37,14 @@ class LinearFeedback:
     )
 
     def __post_init__(self):
-        if not (self.degree >= 1 and self.lags >= 0):
-            raise ValueError(f"degree/lags: expected >= 1 and >= 0, got {self.degree}, {self.lags}")
+        for name, low in (("degree", 1), ("lags", 0)):
+            if not is_int(getattr(self, name), low):
+                raise ValueError(f"{name}: expected an integer >= {low}, got "
+                                 f"{getattr(self, name)!r}")
+        if not isinstance(self.affine, (bool, np.bool_)):
+            raise ValueError(f"affine: expected a bool, got {self.affine!r}")
+        if not isinstance(self.prior, GaussianRegression):
+            raise ValueError(f"prior: expected a GaussianRegression, got {self.prior!r}")
 
     def phi(self, x):
         """Polynomial features of the state (..., D) -> (..., P)."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
+import numpy as np
 import numpyro.distributions as dist
 
 from ..data import is_int
@@ -50,8 +51,12 @@ class AutoRegressive:
     )
 
     def __post_init__(self):
-        if not (isinstance(self.lags, int) and self.lags >= 1):
+        if not is_int(self.lags, 1):
             raise ValueError(f"lags: expected an integer >= 1, got {self.lags!r}")
+        if not isinstance(self.affine, (bool, np.bool_)):
+            raise ValueError(f"affine: expected a bool, got {self.affine!r}")
+        if not isinstance(self.prior, GaussianRegression):
+            raise ValueError(f"prior: expected a GaussianRegression, got {self.prior!r}")
 
     def num_features(self, obs_dim: int, act_dim: int) -> int:
         return self.lags * obs_dim + act_dim + int(self.affine)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from .base import register_site_dims
+from .base import is_real, register_site_dims
 from .regression import GaussianRegression, m_step_route
 
 _PREFIX = "init"
@@ -34,8 +34,11 @@ class InitialState:
     )
 
     def __post_init__(self):
-        if not self.concentration >= 1.0:
-            raise ValueError(f"concentration: expected >= 1, got {self.concentration}")
+        if not (is_real(self.concentration) and self.concentration >= 1.0):
+            raise ValueError(f"concentration: expected a finite number >= 1, got "
+                             f"{self.concentration!r}")
+        if not isinstance(self.gaussian, GaussianRegression):
+            raise ValueError(f"gaussian: expected a GaussianRegression, got {self.gaussian!r}")
 
     def sample(self, num_states: int, obs_dim: int) -> dict:
         alpha = jnp.full(num_states, self.concentration)

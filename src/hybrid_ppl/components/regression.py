@@ -45,6 +45,7 @@ from numpyro.infer import init_to_median
 from numpyro.infer.util import log_density
 
 from ..optim import lbfgs_step
+from .base import is_real
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -126,18 +127,16 @@ class GaussianRegression:
     def __post_init__(self):
         if self.noise not in ("full", "diag"):
             raise ValueError(f"noise: expected 'full' or 'diag', got {self.noise!r}")
-        k = self.shrinkage
-        if isinstance(k, bool) or not isinstance(k, int | float) or not (0 <= k < math.inf):
-            raise ValueError(f"shrinkage: expected a finite number >= 0, got {self.shrinkage}")
-        for name in ("weight_precision", "noise_scale", "noise_dof"):
+        if not (is_real(self.shrinkage) and self.shrinkage >= 0):
+            raise ValueError(f"shrinkage: expected a finite number >= 0, got {self.shrinkage!r}")
+        for name in ("weight_precision", "noise_dof", "noise_scale"):
             value = getattr(self, name)
             if value is None and name == "noise_scale":
                 if not self.noise_dof > 1:
                     raise ValueError("noise_dof: a relative noise prior (noise_scale=None) "
                                      f"needs noise_dof > 1, got {self.noise_dof}")
-                continue
-            if not (value > 0 and math.isfinite(value)):
-                raise ValueError(f"{name}: expected a positive finite number, got {value}")
+            elif not (is_real(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
 
     @property
     def relative(self) -> bool:

@@ -33,7 +33,7 @@ from numpyro.infer.util import log_density
 
 from ..data import is_int
 from ..optim import lbfgs_step
-from .base import TransitionStats, register_site_dims
+from .base import TransitionStats, is_real, register_site_dims
 from .features import monomials, num_monomials
 
 register_site_dims({"trans_source_weights": ("state", "state_to", "trans_feature")})
@@ -72,8 +72,9 @@ class SourceRecurrent:
             if not is_int(getattr(self, name), 1):
                 raise ValueError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
         for name in ("logit_scale", "weight_scale"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"{name}: expected a positive number, got {getattr(self, name)!r}")
+            if not (is_real(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got "
+                                 f"{getattr(self, name)!r}")
 
     def _features(self, v):
         return v if self.degree == 1 else monomials(v, self.degree)

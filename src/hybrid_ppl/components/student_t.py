@@ -33,6 +33,7 @@ from jax.scipy.special import gammaln
 from numpyro.infer.util import log_density
 
 from ..data import is_int
+from .base import is_real
 from .dynamics import _PREFIX, AutoRegressive
 
 
@@ -51,7 +52,7 @@ class StudentTAutoRegressive(AutoRegressive):
 
     def __post_init__(self):
         super().__post_init__()
-        if not (float(self.dof) > 0 and math.isfinite(float(self.dof))):
+        if not (is_real(self.dof) and self.dof > 0):
             raise ValueError(f"dof: expected a positive finite number, got {self.dof!r}")
         if not is_int(self.inner_steps, 1):
             raise ValueError(f"inner_steps: expected an integer >= 1, got {self.inner_steps!r}")

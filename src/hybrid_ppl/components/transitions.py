@@ -13,7 +13,8 @@ and ``pairwise`` (which E-step statistics the M-step needs; both classes here: `
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -26,7 +27,7 @@ from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
 
 from ..data import is_int
-from .base import TransitionStats, register_site_dims
+from .base import TransitionStats, is_real, register_site_dims
 from .features import monomials, num_monomials
 
 register_site_dims({
@@ -64,11 +65,10 @@ class Stationary:
     m_step_route = "closed form"
 
     def __post_init__(self):
-        if not (self.concentration >= 1.0 and self.stickiness >= 0.0):
-            raise ValueError(
-                "concentration/stickiness: expected concentration >= 1 and stickiness >= 0, got "
-                f"{self.concentration}, {self.stickiness}"
-            )
+        for name, low in (("concentration", 1.0), ("stickiness", 0.0)):
+            value = getattr(self, name)
+            if not (is_real(value) and value >= low):
+                raise ValueError(f"{name}: expected a finite number >= {low:g}, got {value!r}")
 
     def _alpha(self, K):
         return self.concentration + self.stickiness * jnp.eye(K)
@@ -118,6 +118,23 @@ class _MLP(nn.Module):
         return nn.Dense(self.out, name="out")(v)
 
 
+_KIND_OPTIONS = {"degree": "polynomial", "hidden": "neural", "activation": "neural"}
+
+
+@functools.cache
+def _is_activation(name: str) -> bool:
+    """Whether ``flax.linen.<name>`` is an activation function: one of ``flax.linen.activation``
+    (not a class such as ``Dense``) that maps an array to one of the same shape."""
+    f = getattr(nn.activation, name, None)
+    if not callable(f) or isinstance(f, type):
+        return False
+    try:
+        out = jax.eval_shape(f, jax.ShapeDtypeStruct((2, 3), jnp.float32))
+    except Exception:  # whatever it raises, it is not an activation
+        return False
+    return getattr(out, "shape", None) == (2, 3)
+
+
 @dataclass(frozen=True)
 class Recurrent:
     """Input-driven transitions ``logits_ij(v) = R_ij + g_j(v)``, ``v`` the standardised
@@ -126,7 +143,9 @@ class Recurrent:
     Args:
         kind: "linear", "polynomial" or "neural".
         degree: polynomial degree (kind="polynomial").
-        hidden: hidden layer widths (kind="neural"); activation: a flax.linen activation name.
+        hidden: hidden layer widths (kind="neural"); activation: a flax.linen activation name
+            (kind="neural"). An option of another kind must keep its default (it would be
+            ignored).
         logit_scale, weight_scale: prior std of R and of the input weights (Normal priors;
             override :meth:`weight_prior` for another prior of the weights).
         num_steps, learning_rate, batch_size: Adam steps per M-step on mini-batches of
@@ -155,23 +174,32 @@ class Recurrent:
     def __post_init__(self):
         if self.kind not in ("linear", "polynomial", "neural"):
             raise ValueError(f"kind: expected linear, polynomial or neural, got {self.kind!r}")
+        # one class for every kind: an option of another kind must keep its default (a value
+        # there would be silently ignored)
+        for f in fields(self):
+            if f.name in _KIND_OPTIONS and self.kind != _KIND_OPTIONS[f.name]:
+                value = getattr(self, f.name)
+                if not (isinstance(value, type(f.default)) and value == f.default):
+                    raise ValueError(f"{f.name}: only kind={_KIND_OPTIONS[f.name]!r} uses it, "
+                                     f"got {value!r} with kind={self.kind!r}")
         if self.kind == "polynomial" and not is_int(self.degree, 1):
             raise ValueError(f"degree: expected an integer >= 1, got {self.degree!r}")
         if self.kind == "neural":
             if not (isinstance(self.hidden, tuple) and all(is_int(h, 1) for h in self.hidden)):
                 raise ValueError(f"hidden: expected a tuple of positive integer widths such as "
                                  f"(24,), got {self.hidden!r}")
-            if not callable(getattr(nn, str(self.activation), None)):
-                raise ValueError(f"activation: expected a flax.linen activation name such as "
-                                 f"'relu' or 'tanh', got {self.activation!r}")
+            if not (isinstance(self.activation, str) and _is_activation(self.activation)):
+                raise ValueError(f"activation: expected the name of a flax.linen activation "
+                                 f"function such as 'relu' or 'tanh', got {self.activation!r}")
         if not is_int(self.num_steps, 1):
             raise ValueError(f"num_steps: expected an integer >= 1, got {self.num_steps!r}")
         if self.batch_size is not None and not is_int(self.batch_size, 1):
             raise ValueError(f"batch_size: expected None or an integer >= 1, got "
                              f"{self.batch_size!r}")
         for name in ("logit_scale", "weight_scale", "learning_rate"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"{name}: expected a positive number, got {getattr(self, name)!r}")
+            if not (is_real(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got "
+                                 f"{getattr(self, name)!r}")
 
     # ---- features -------------------------------------------------------------------------
     def _num_features(self, in_dim):

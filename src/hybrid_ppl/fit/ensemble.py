@@ -81,6 +81,8 @@ def fit_ensemble(spec: RARHMM, obs, act=None, *, members: int = 4, seed: int = 0
     :meth:`RARHMM.fit` argument passes through) and keep every fit."""
     if not is_int(members, 1):
         raise ValueError(f"members: expected an integer >= 1, got {members!r}")
+    if not is_int(seed, 0):
+        raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
     if "restarts" in fit_kwargs:
         raise ValueError("restarts: an ensemble keeps every start; use members")
     return Ensemble(tuple(spec.fit(obs, act, seed=seed + m, **fit_kwargs)

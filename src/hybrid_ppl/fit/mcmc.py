@@ -19,6 +19,7 @@ sites), more than the windowed estimate, regularised towards 1e-3 per variance, 
 from __future__ import annotations
 
 import functools
+import inspect
 import warnings
 from typing import NamedTuple
 
@@ -34,6 +35,8 @@ from numpyro.infer.util import (
     unconstrain_fn,
 )
 
+from ..components.base import is_real
+from ..data import is_int
 from ..model import RARHMM
 from .relabel import relabel_attrs, relabel_draws
 from .result import to_datatree
@@ -88,6 +91,19 @@ def fit_nuts(spec: RARHMM, obs, act=None, *, init=None, num_warmup: int = 500,
         _check_int(name, value, low)
     if "potential_fn" in nuts_kwargs or "model" in nuts_kwargs:
         raise ValueError("nuts_kwargs: the model is spec.model; pass no model or potential_fn")
+    if unknown := sorted(set(nuts_kwargs) - set(inspect.signature(NUTS).parameters)):
+        raise ValueError(f"nuts_kwargs: {unknown[0]!r} is not an argument of numpyro.infer.NUTS")
+    if "target_accept_prob" in nuts_kwargs:
+        p = nuts_kwargs["target_accept_prob"]
+        if not (is_real(p) and 0 < p < 1):
+            raise ValueError(f"target_accept_prob: expected a number in (0, 1), got {p!r}")
+    if "max_tree_depth" in nuts_kwargs:
+        depth = nuts_kwargs["max_tree_depth"]
+        pair = isinstance(depth, (tuple, list)) and len(depth) == 2
+        if not (is_int(depth, 1) or (pair and all(is_int(v, 1) for v in depth))):
+            raise ValueError(f"max_tree_depth: expected an integer >= 1 or a pair of them "
+                             f"(warm-up, sampling), got {depth!r}")
+        nuts_kwargs["max_tree_depth"] = tuple(depth) if pair else depth
     inits = list(init) if isinstance(init, (list, tuple)) else None
     if inits is not None:
         if not inits:

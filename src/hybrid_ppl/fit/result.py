@@ -159,7 +159,11 @@ class FitResult:
         (N,T,U) is required when U > 0. Closed loop: actions are drawn from the controllers
         (``act`` may give the first M conditioned actions)."""
         spec = self.spec
-        N, T, U = num_sequences, num_steps, spec.act_dim
+        for name, value, low in (("seed", seed, 0), ("num_steps", num_steps, 1),
+                                 ("num_sequences", num_sequences, 1)):
+            if not is_int(value, low):
+                raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+        N, T, U = int(num_sequences), int(num_steps), spec.act_dim
         if act is None:
             if U and spec.controls is None:
                 raise ValueError("act: an open-loop model with inputs needs the actions to sample")
@@ -167,6 +171,8 @@ class FitResult:
         act = np.asarray(act, dtype=np.float64)
         if act.shape != (N, T, U):
             raise ValueError(f"act: expected shape {(N, T, U)}, got {act.shape}")
+        if not np.all(np.isfinite(act)):
+            raise ValueError("act: expected finite actions, got NaN or infinite entries")
         keys = jax.random.split(jax.random.key(seed), N)
         return tuple(np.asarray(a) for a in _sample(spec, self.params, self.input_stats, keys,
                                                     jnp.asarray(act)))
