@@ -42,6 +42,23 @@ def test_mean_forecast_against_a_plain_numpy_nmse(two_fits):
         np.testing.assert_allclose(got[h], np.mean(per_seq), rtol=1e-10)
 
 
+def test_periodic_columns_are_averaged_on_the_circle(two_fits):
+    """A periodic box (an angle that wraps into [low, high)): each member's forecast wrapped,
+    their mean the circular one (two members at low + eps and high - eps average to the
+    wrap point, not to the middle of the box)."""
+    ens, obs, act, _ = two_fits
+    box = (np.array([-0.5]), np.array([0.5]), np.array([True]))
+    preds = np.stack([m.forecast(obs, act, horizon=3, bounds=box) for m in ens.members])
+    ok = ~np.isnan(preds)
+    assert np.all((preds[ok] >= -0.5) & (preds[ok] < 0.5))
+    angle = 2 * np.pi * (preds + 0.5)
+    circ = -0.5 + np.mod(np.arctan2(np.sin(angle).mean(0), np.cos(angle).mean(0)),
+                         2 * np.pi) / (2 * np.pi)
+    got = ens.forecast(obs, act, horizon=3, bounds=box)
+    assert np.nanmax(np.abs(circ - preds.mean(0))) > 0.1  # the circular mean matters here
+    np.testing.assert_allclose(got, circ, atol=1e-12)
+
+
 def test_one_member_is_the_fit_and_the_likelihood_is_the_mixtures(two_fits):
     ens, obs, act, _ = two_fits
     a, b = ens.members

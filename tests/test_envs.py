@@ -258,7 +258,8 @@ def test_exploration_data_conventions(pendulum_data):
 @pytest.mark.parametrize("system", [pendulum, cartpole, ball], ids=lambda m: m.NAME)
 def test_the_deterministic_step_stays_within_the_limits(system):
     """``limits``: a box per observation space that every state after a step lies in (the
-    pendulum's and cart-pole's velocity clips are reached, so the box is tight there)."""
+    pendulum's and cart-pole's velocity clips are reached, so the box is tight there), its
+    periodic columns exactly the wrapped joint angles."""
     params = system.Params()
     key = jax.random.key(0)
     x = jax.vmap(lambda k: system.reset(k, params))(jax.random.split(key, 2000))
@@ -266,10 +267,14 @@ def test_the_deterministic_step_stays_within_the_limits(system):
     u = jax.random.uniform(key, (2000, system.ACT_DIM), minval=-10.0, maxval=10.0)
     nxt = jax.vmap(system.step, (None, 0, 0))(params, x, u)
     for observation, dim in system.OBS_DIMS.items():
-        low, high = hybrid_ppl.envs.limits(system.NAME, observation)
+        low, high, periodic = hybrid_ppl.envs.limits(system.NAME, observation)
         obs = np.asarray(system.observe(nxt, observation))
-        assert low.shape == high.shape == (dim,)
+        assert low.shape == high.shape == periodic.shape == (dim,)
         assert np.all((obs >= low) & (obs <= high))
+        angle = {"pendulum": 0, "cartpole": 1}.get(system.NAME)
+        expected = np.arange(dim) == angle if observation == "joint" else np.zeros(dim, bool)
+        np.testing.assert_array_equal(periodic, expected)
+        assert np.all(obs[:, periodic] < high[periodic])  # wrapped into [low, high)
         if system is not ball:  # the velocity clips: reached, so the box is not loose
             assert np.isclose(obs[:, -1].max(), high[-1]) and np.isclose(obs[:, -1].min(), low[-1])
     with pytest.raises(ValueError, match="observation"):

@@ -222,7 +222,21 @@ def test_forecast_clips_to_the_training_range(switching_data):
     np.testing.assert_array_equal(
         fit.forecast(obs, act, horizon=H, clip=None, bounds=(stats.low[:D], stats.high[:D])),
         fit.forecast(obs, act, horizon=H, clip=0.0))
-    for bad in ((lo, hi[:-1]), (hi, lo), (lo * np.nan, hi), "box"):
+    # a periodic column (an angle that wraps) is wrapped into [low, high) instead of clipped
+    periodic = np.arange(D) == 0
+    wrapped = fit.forecast(obs, act, horizon=H, bounds=(*box, periodic))
+
+    def wrap_box(v):
+        v = np.clip(v, lo, hi)
+        return np.where(periodic, box[0] + np.mod(v - box[0], box[1] - box[0]),
+                        np.clip(v, *box))
+
+    assert not np.allclose(wrapped[0, :-H], boxed[0, :-H])  # the wrap acts on these data
+    for t in range(len(x) - H):
+        ref, _ = _np_rollout(p, 1, x, u, log_filt, t, H, "mode", wrap_box)
+        np.testing.assert_allclose(wrapped[0, t], ref, rtol=1e-9, atol=1e-10)
+    for bad in ((lo, hi[:-1]), (hi, lo), (lo * np.nan, hi), "box", (lo, hi, periodic[:-1]),
+                (lo, hi, periodic.astype(float)), (-inf, inf, periodic)):
         with pytest.raises(ValueError, match="bounds"):
             fit.forecast(obs, act, horizon=H, bounds=bad)
 

@@ -45,15 +45,48 @@ class Standardization(NamedTuple):
         return cls(jnp.zeros(dim), jnp.ones(dim), jnp.full(dim, -jnp.inf), jnp.full(dim, jnp.inf))
 
 
-def bounded(x, low, high, margin, box=None):
+class Box(NamedTuple):
+    """A box known about a system, in its observation space: ``low, high (D,)`` and which
+    columns are ``periodic (D,)`` (bool, or None for none; angles that wrap, e.g. at
+    ``[-pi, pi)``). A periodic column is wrapped into ``[low, high)``, the others are
+    clipped to ``[low, high]`` (:func:`hybrid_ppl.envs.limits`,
+    :func:`hybrid_ppl.forecast.check_bounds`)."""
+
+    low: jax.Array
+    high: jax.Array
+    periodic: jax.Array
+
+    def apply(self, x):
+        """``x (..., D)`` clipped into the box, periodic columns wrapped."""
+        if self.periodic is None:
+            return jnp.clip(x, self.low, self.high)
+        wrapped = self.low + jnp.mod(x - self.low, jnp.where(self.periodic, self.high - self.low,
+                                                             1.0))
+        return jnp.where(self.periodic, wrapped, jnp.clip(x, self.low, self.high))
+
+    def mean(self, x, axis: int = 0):
+        """The mean of ``x`` over ``axis``, circular in the periodic columns (the angle of the
+        mean unit vector): how an ensemble averages forecasts of an angle that wraps."""
+        x = jnp.asarray(x)
+        if self.periodic is None:
+            return x.mean(axis)
+        period = jnp.where(self.periodic, self.high - self.low, 2 * jnp.pi)
+        angle = 2 * jnp.pi * (x - self.low) / period
+        circ = self.low + period * jnp.mod(
+            jnp.arctan2(jnp.sin(angle).mean(axis), jnp.cos(angle).mean(axis)), 2 * jnp.pi
+        ) / (2 * jnp.pi)
+        return jnp.where(self.periodic, circ, x.mean(axis))
+
+
+def bounded(x, low, high, margin, box: Box | None = None):
     """``x`` clipped to ``[low, high]`` widened by ``margin`` times its width on each side
-    (``margin`` None: not), then to ``box`` (None, or ``(low, high)`` known about the system,
+    (``margin`` None: not), then into ``box`` (None, or a :class:`Box` known about the system,
     :func:`hybrid_ppl.forecast.check_bounds`): how every forecast in the library stays near its
     data and inside the system's limits."""
     if margin is not None:
         pad = margin * (high - low)
         x = jnp.clip(x, low - pad, high + pad)
-    return x if box is None else jnp.clip(x, *box)
+    return x if box is None else box.apply(x)
 
 
 def standardization(batch: Batch) -> Standardization:

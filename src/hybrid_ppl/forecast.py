@@ -19,7 +19,9 @@ environments clip their own states, and a forecast inside the range is unchanged
 about the system, such as its state limits (:func:`hybrid_ppl.envs.limits`). A velocity that
 saturates at a limit is then forecast to saturate there too, where a rollout would otherwise run
 past it; the training range cannot stand in for it, since a dataset that never reached a limit
-would cut legitimate states (``benchmarks/bench_bounds.py``).
+would cut legitimate states (``benchmarks/bench_bounds.py``). A box's periodic columns
+(``(low, high, periodic)``, :class:`~hybrid_ppl.data.Box`) are wrapped into ``[low, high)``
+instead: a forecast angle that passes ``pi`` comes back at ``-pi``, as the observation does.
 
 Everything is vmapped over sequences and start indices and scanned over the horizon.
 """
@@ -33,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import inference
-from .data import is_int
+from .data import Box, is_int
 from .model import RARHMM, Design
 
 
@@ -45,22 +47,36 @@ def check_clip(clip) -> float | None:
     return None if clip is None else float(clip)
 
 
-def check_bounds(bounds, dim: int):
-    """``bounds`` validated: None, or ``(low, high)`` of shape ``(dim,)`` each, not NaN (±inf
-    allowed), ``low <= high``; returned as float arrays."""
+def check_bounds(bounds, dim: int) -> Box | None:
+    """``bounds`` validated: None, ``(low, high)`` or ``(low, high, periodic)`` (a
+    :class:`~hybrid_ppl.data.Box`, e.g. :func:`hybrid_ppl.envs.limits`), each ``(dim,)``;
+    ``low <= high``, no NaN (±inf allowed except in a periodic column, which needs
+    ``low < high``); returned as a :class:`~hybrid_ppl.data.Box` of arrays (``periodic`` None
+    where no column is, so that a plain box compiles to a plain clip)."""
     if bounds is None:
         return None
     try:
-        low, high = (np.asarray(b, dtype=float) for b in bounds)
+        parts = [np.asarray(b) for b in bounds]
+        if len(parts) not in (2, 3):
+            raise TypeError
+        low, high = (np.asarray(b, dtype=float) for b in parts[:2])
+        periodic = parts[2] if len(parts) == 3 else np.zeros(low.shape, bool)
     except (TypeError, ValueError):
-        raise ValueError(f"bounds: expected None or a pair (low, high) of ({dim},) arrays, "
-                         f"got {bounds!r}") from None
-    if low.shape != (dim,) or high.shape != (dim,):
-        raise ValueError(f"bounds: expected (low, high) of shape ({dim},) each (the observation "
-                         f"dimension), got {low.shape} and {high.shape}")
+        raise ValueError(f"bounds: expected None, (low, high) or (low, high, periodic) of "
+                         f"({dim},) arrays, got {bounds!r}") from None
+    if not all(b.shape == (dim,) for b in (low, high, periodic)):
+        raise ValueError(f"bounds: expected (low, high[, periodic]) of shape ({dim},) each (the "
+                         f"observation dimension), got {[np.shape(b) for b in bounds]}")
+    if periodic.dtype != bool:
+        raise ValueError(f"bounds: periodic must be a boolean array, got dtype {periodic.dtype}")
     if np.isnan(low).any() or np.isnan(high).any() or np.any(low > high):
         raise ValueError(f"bounds: expected low <= high and no NaN, got {low} and {high}")
-    return jnp.asarray(low), jnp.asarray(high)
+    if not np.all(np.isfinite(low[periodic]) & np.isfinite(high[periodic])
+                  & (low[periodic] < high[periodic])):
+        raise ValueError(f"bounds: a periodic column needs finite low < high, got {low} and "
+                         f"{high} with periodic {periodic}")
+    return Box(jnp.asarray(low), jnp.asarray(high),
+               jnp.asarray(periodic) if periodic.any() else None)
 
 
 def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
@@ -89,7 +105,7 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
 def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "mode",
                     clip: float | None = 1.0, bounds=None):
     """Forecasts ``(N, T, H, D)``: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t
-    (``bounds``: None or ``(low, high)``, see :func:`check_bounds`).
+    (``bounds``: None or a :class:`~hybrid_ppl.data.Box`, see :func:`check_bounds`).
 
     Entries whose start precedes the first conditionable step (t < L-1) or whose target lies
     past the sequence end are NaN.

@@ -49,6 +49,7 @@ from .components.base import (
     InitialStateComponent,
     TransitionsComponent,
     TransitionStats,
+    check_roles,
 )
 from .components.regression import PooledFit, pooled_fit
 from .data import Batch, Standardization, as_batch, is_int, standardization
@@ -126,6 +127,7 @@ class RARHMM:
             v = getattr(self, name)
             if not is_int(v, low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        check_roles(self)
         if self.controls is not None and self.act_dim == 0:
             raise ValueError("controls: a closed-loop model needs act_dim >= 1")
 

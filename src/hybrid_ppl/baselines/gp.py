@@ -158,7 +158,7 @@ def forecast_posterior(post: Posterior, obs, act, horizon: int,
     """``(N, T, H, D)``: ``[n, t, h-1]`` applies the mean h times from ``obs[n, t]`` with the true
     ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. All N*T starts at once. Every forecast
     state is clipped to the training observations' range widened by ``clip`` of it on each
-    side (None: unbounded), and to ``bounds`` (None or ``(low (D,), high (D,))``), as the
+    side (None: unbounded), and into ``bounds`` (None or a :class:`~hybrid_ppl.data.Box`), as the
     other models' forecasts."""
     N, T, D = obs.shape
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(horizon)[None, :], 0, T - 1)  # (T, H)
@@ -370,7 +370,8 @@ class FittedGP:
     def forecast(self, obs, act, horizon: int = 1, bounds=None) -> np.ndarray:
         """``(N, T, H, D)``; ``[n, t, h-1]`` predicts ``x_{t+h}`` from ``obs[n, t]`` fed the
         true ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. ``bounds``: None or ``(low (D,),
-        high (D,))``, a box every forecast state is clipped to besides the training range (as
+        high (D,)[, periodic (D,)])``, a box every forecast state is kept in besides the
+        training range (as
         :meth:`hybrid_ppl.FitResult.forecast`)."""
         require_x64()
         obs, act = _check_pair(obs, act, dims=(self.obs_dim, self.act_dim))

@@ -161,7 +161,7 @@ def _next(target: str, norm: _Norm, x, y):
 
 def _clip(spec, norm: _Norm, x, bounds=None):
     """``x`` kept near the training range (:func:`hybrid_ppl.data.bounded`) and inside
-    ``bounds`` (None or ``(low, high)``, :func:`hybrid_ppl.forecast.check_bounds`)."""
+    ``bounds`` (None or a :class:`~hybrid_ppl.data.Box`)."""
     return bounded(x, norm.lo, norm.hi, spec.clip_margin, bounds)
 
 
@@ -529,8 +529,8 @@ class NeuralFit:
     def forecast(self, obs, act=None, horizon: int = 1, bounds=None) -> np.ndarray:
         """``(N, T, H, D)`` forecasts: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t with
         the true ``u_t .. u_{t+h-1}``; NaN where ``t + h > T - 1``. ``act`` may be None when
-        the fit has no inputs. ``bounds``: None or ``(low (D,), high (D,))``, a box every
-        forecast state is clipped to besides the training range (as
+        the fit has no inputs. ``bounds``: None or ``(low (D,), high (D,)[, periodic (D,)])``, a
+        box every forecast state is kept in besides the training range (as
         :meth:`hybrid_ppl.FitResult.forecast`)."""
         require_x64()
         if not is_int(horizon, 1):
@@ -539,7 +539,7 @@ class NeuralFit:
         bounds = _forecast.check_bounds(bounds, self.obs_dim)
         dt = self.spec._dtype
         if bounds is not None:
-            bounds = tuple(b.astype(dt) for b in bounds)
+            bounds = bounds._replace(low=bounds.low.astype(dt), high=bounds.high.astype(dt))
         f = _forecast_fnn if isinstance(self.spec, FNN) else _forecast_recurrent
         pred = f(self.spec, self.params, self.norm, jnp.asarray(obs, dt), jnp.asarray(act, dt),
                  int(horizon), bounds)

@@ -31,8 +31,7 @@ hanging-down reset ``th ~ U[pi ± pi/18]`` with zero velocities), ``params=``; p
 is the protocol's rollout length (150 ball, 250 others); pass ``max_episode_steps=`` to change.
 """
 
-import numpy as np
-
+from hybrid_ppl.data import Box
 from hybrid_ppl.envs import ball, base, cartpole, collect, pendulum
 from hybrid_ppl.envs.collect import Dataset, open_loop, random_rollouts, rollout, simulate, splits
 
@@ -53,11 +52,12 @@ def get_system(env):
     raise ValueError(f"env must be a system name, gymnasium id or module, got {env!r}")
 
 
-def limits(env, observation: str = "joint", params=None) -> tuple[np.ndarray, np.ndarray]:
-    """``(low (D,), high (D,))``: the system's state limits in an observation space, the box
-    its deterministic ``step`` never leaves (the process noise, added after it, can take an
-    observation a few noise sds past it); ``params``: the system's, default ``Params()``. For
-    forecasts that respect them: ``fit.forecast(..., bounds=hp.envs.limits("pendulum",
+def limits(env, observation: str = "joint", params=None) -> Box:
+    """``Box(low (D,), high (D,), periodic (D,))``: the system's state limits in an observation
+    space, the box its deterministic ``step`` never leaves (the process noise, added after it,
+    can take an observation a few noise sds past it), with the joint angles periodic (wrapped
+    into ``[-pi, pi)``, as the observation is); ``params``: the system's, default ``Params()``.
+    For forecasts that respect them: ``fit.forecast(..., bounds=hp.envs.limits("pendulum",
     "trig"))``."""
     system = get_system(env)
     return system.limits(system.Params() if params is None else params, observation)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hybrid_ppl.data import Box
 from hybrid_ppl.envs.base import clip_action, rk4
 
 NAME = "ball"
@@ -60,11 +61,11 @@ def reset(key: jax.Array, params: Params, init: str = "global") -> jax.Array:
                               maxval=jnp.array([10.0, 2.0]))
 
 
-def limits(params: Params, observation: str = "joint") -> tuple[np.ndarray, np.ndarray]:
-    """``(low, high)`` of the observation: none (the ball's states are not clipped)."""
+def limits(params: Params, observation: str = "joint") -> Box:
+    """The observation's box: none (the ball's states are not clipped)."""
     if observation != "joint":
         raise ValueError(f"observation must be one of {sorted(OBS_DIMS)}, got {observation!r}")
-    return np.full(2, -np.inf), np.full(2, np.inf)
+    return Box(np.full(2, -np.inf), np.full(2, np.inf), np.zeros(2, bool))
 
 
 def observe(state: jax.Array, observation: str = "joint") -> jax.Array:

@@ -11,7 +11,8 @@ A *system* is a module (``ball``, ``pendulum``, ``cartpole``) exposing
   (action clip, RK4, state clip / bounce rule);
 - ``reset(key, params, init) -> state``; ``observe(state, observation) -> obs`` (any leading
   axes); ``cost(state, action)`` (any leading axes); ``energy(params, state)``;
-  ``observation_bounds(observation) -> (low, high)`` for the gymnasium Box.
+  ``observation_bounds(observation) -> (low, high)`` for the gymnasium Box;
+  ``limits(params, observation) -> hybrid_ppl.data.Box``, the states' known limits.
 """
 
 from collections.abc import Callable

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hybrid_ppl.data import Box
 from hybrid_ppl.envs.base import clip_action, rk4, wrap
 
 NAME = "cartpole"
@@ -84,17 +85,19 @@ def reset(key: jax.Array, params: Params, init: str = "global") -> jax.Array:
     return jax.random.uniform(key, (STATE_DIM,), minval=low, maxval=high)
 
 
-def limits(params: Params, observation: str = "joint") -> tuple[np.ndarray, np.ndarray]:
-    """``(low, high)`` of the observation: the state clip ``±x_max``, ``±xdot_max``,
-    ``±thdot_max``, the angle in ``[-pi, pi]`` (joint) or ``cos``, ``sin`` in ``[-1, 1]``."""
+def limits(params: Params, observation: str = "joint") -> Box:
+    """The observation's box: the state clip ``±x_max``, ``±xdot_max``, ``±thdot_max``, the
+    angle wrapped into ``[-pi, pi)`` (joint, periodic) or ``cos``, ``sin`` in ``[-1, 1]``."""
     p = params
     if observation == "joint":
         high = np.array([p.x_max, np.pi, p.xdot_max, p.thdot_max])
+        periodic = np.array([False, True, False, False])
     elif observation == "trig":
         high = np.array([p.x_max, 1.0, 1.0, p.xdot_max, p.thdot_max])
+        periodic = np.zeros(5, bool)
     else:
         raise ValueError(f"observation must be one of {sorted(OBS_DIMS)}, got {observation!r}")
-    return -high, high
+    return Box(-high, high, periodic)
 
 
 def observe(state: jax.Array, observation: str = "joint") -> jax.Array:

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hybrid_ppl.data import Box
 from hybrid_ppl.envs.base import clip_action, rk4, wrap
 
 NAME = "pendulum"
@@ -71,14 +72,14 @@ def reset(key: jax.Array, params: Params, init: str = "global") -> jax.Array:
     return jax.random.uniform(key, (STATE_DIM,), minval=low, maxval=high)
 
 
-def limits(params: Params, observation: str = "joint") -> tuple[np.ndarray, np.ndarray]:
-    """``(low, high)`` of the observation: the angle in ``[-pi, pi]`` (joint) or ``cos``, ``sin``
-    in ``[-1, 1]`` (trig), the speed at its clip ``±max_speed``."""
+def limits(params: Params, observation: str = "joint") -> Box:
+    """The observation's box: the angle wrapped into ``[-pi, pi)`` (joint, periodic) or
+    ``cos``, ``sin`` in ``[-1, 1]`` (trig), the speed at its clip ``±max_speed``."""
     v = params.max_speed
     if observation == "joint":
-        return np.array([-np.pi, -v]), np.array([np.pi, v])
+        return Box(np.array([-np.pi, -v]), np.array([np.pi, v]), np.array([True, False]))
     if observation == "trig":
-        return np.array([-1.0, -1.0, -v]), np.array([1.0, 1.0, v])
+        return Box(np.array([-1.0, -1.0, -v]), np.array([1.0, 1.0, v]), np.zeros(3, bool))
     raise ValueError(f"observation must be one of {sorted(OBS_DIMS)}, got {observation!r}")
 
 

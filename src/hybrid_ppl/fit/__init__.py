@@ -28,7 +28,8 @@ def _check_budget(num_iters, restarts, seed, tol, chunk):
     _check_int("restarts", restarts, 1)
     _check_int("seed", seed, 0)
     _check_int("chunk", chunk, 1)
-    if not (isinstance(tol, (int, float, np.floating)) and np.isfinite(tol) and tol >= 0):
+    if not (isinstance(tol, (int, float, np.floating)) and not isinstance(tol, bool)
+            and np.isfinite(tol) and tol >= 0):
         raise ValueError(f"tol: expected a finite number >= 0, got {tol!r}")
 
 

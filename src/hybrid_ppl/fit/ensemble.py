@@ -61,9 +61,12 @@ class Ensemble:
 
     def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
                  clip: float | None = 1.0, bounds=None):
-        """(N, T, H, D): the mean of the members' :meth:`FitResult.forecast`."""
-        return np.mean([m.forecast(obs, act, horizon, mode, lengths, clip, bounds)
-                        for m in self.members], axis=0)
+        """(N, T, H, D): the mean of the members' :meth:`FitResult.forecast`, circular in the
+        periodic columns of ``bounds`` (:meth:`hybrid_ppl.data.Box.mean`)."""
+        pred = np.stack([m.forecast(obs, act, horizon, mode, lengths, clip, bounds)
+                         for m in self.members])
+        box = _forecast.check_bounds(bounds, self.members[0].spec.obs_dim)
+        return pred.mean(0) if box is None else np.asarray(box.mean(pred, axis=0))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0, bounds=None):

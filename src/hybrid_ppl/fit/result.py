@@ -124,8 +124,9 @@ class FitResult:
         """(N, T, H, D) forecasts; ``[n, t, h-1]`` predicts ``x_{t+h}`` from the belief at t
         (see :mod:`hybrid_ppl.forecast`). ``mode``: "mode" (paper) or "mean". ``clip``: forecast
         states stay in the training range widened by this fraction of it (None: unbounded).
-        ``bounds``: ``(low (D,), high (D,))``, a box known about the system that forecast
-        states stay in as well (e.g. :func:`hybrid_ppl.envs.limits`; None: none)."""
+        ``bounds``: ``(low (D,), high (D,)[, periodic (D,)])``, a box known about the system
+        that forecast states stay in as well, periodic columns wrapped (e.g.
+        :func:`hybrid_ppl.envs.limits`; None: none)."""
         return self._forecast(self._design(obs, act, lengths), horizon, mode, clip, bounds)
 
     def _forecast(self, d, horizon, mode, clip, bounds=None):
