@@ -250,6 +250,35 @@ def test_bad_input_raises_value_error(make, match):
         hp.RARHMM(2, 2, 1).fit(o, a, num_iters=1, progress=False)
 
 
+def test_batch_checks_lengths_per_sequence_and_dtypes():
+    """Validation that needs no fit: each sequence's own length bounds its ``lengths`` entry
+    (padding is never data), only real numbers are data, and zero-width actions of a model
+    without inputs are no actions, as an array or as a list."""
+    obs, act = _toy(N=2, T=10)
+    spec = hp.RARHMM(2, 2, 1)
+    o, a = [obs[0], obs[1, :5]], [act[0], act[1, :5]]
+    with pytest.raises(ValueError, match=r"lengths\[1\]: 7 exceeds obs\[1\]'s 5 steps"):
+        spec.batch(o, a, lengths=[10, 7])
+    np.testing.assert_array_equal(spec.batch(o, a, lengths=[10, 5]).lengths, [10, 5])
+    for bad_obs, bad_act, name in ((obs > 0, act, "obs"), (obs.astype(str), act, "obs"),
+                                   (obs, act + 1j, "act"), ([obs[0], obs[1] > 0], act, "obs")):
+        with pytest.raises(ValueError, match=f"{name}.*real numbers"):
+            spec.batch(bad_obs, bad_act)
+    free = hp.RARHMM(2, 2)
+    listed = free.batch(list(obs), [np.zeros((10, 0))] * 2)
+    np.testing.assert_array_equal(listed.obs, free.batch(obs, np.zeros((2, 10, 0))).obs)
+
+
+def test_nmse_names_a_single_forecast_target():
+    from hybrid_ppl.forecast import nmse
+
+    obs = np.arange(12.0).reshape(1, 6, 2)
+    with pytest.raises(ValueError, match="horizon 5 there is one forecast target"):
+        nmse(obs, np.zeros((1, 6, 5, 2)), [6], [5], 0)
+    with pytest.raises(ValueError, match="horizon 1 the forecast targets are constant"):
+        nmse(np.ones((1, 6, 2)), np.zeros((1, 6, 1, 2)), [6], [1], 0)
+
+
 def _nan(x):
     x = x.copy()
     x[0, 3, 1] = np.nan

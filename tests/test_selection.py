@@ -53,6 +53,10 @@ def test_held_out_likelihood_and_bic_pick_the_true_number_of_regimes(three_regim
                for x in (train, test)]
     same = compare_models(fits, as_data[0], test_obs=as_data[1])
     assert same.to_dicts() == table.to_dicts()
+    # ... and so are its all-zero actions, which is how the bouncing ball's Datasets come
+    zero = [hp.envs.Dataset(obs=x, act=np.zeros(x.shape[:2] + (1,)), state=x)
+            for x in (train, test)]
+    assert compare_models(fits, zero[0], test_obs=zero[1]).to_dicts() == table.to_dicts()
 
 
 def test_num_free_params_counts_the_unconstrained_dimension(three_regimes):

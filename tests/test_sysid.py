@@ -166,6 +166,10 @@ def test_figures_and_table(study):
     assert sysid.TASKS[TASK].limits  # stored before the system's limits bounded the forecasts
     del stale["entries"]["rarhmm/2"]["limits"]
     assert "| rAR-HMM (2) ‡ |" in figures.table({TASK: stale})
+    # a joint space's entry scored while its angle was clipped at ±pi, not wrapped, is stale
+    assert sysid.TASKS["pendulum-joint"].limits_tag() == "wrapped"
+    assert sysid.stale({"clip": 1.0, "limits": True}, "pendulum-joint")
+    assert not sysid.stale({"clip": 1.0, "limits": "wrapped"}, "pendulum-joint")
 
 
 def test_the_simulator_floor_is_the_process_noise(study):

@@ -119,11 +119,19 @@ class Batch(NamedTuple):
         return jnp.arange(self.obs.shape[1])[None, :] < self.lengths[:, None]
 
 
+def _real(x, name: str) -> np.ndarray:
+    """``x`` as float64; only real numbers (integer or float dtypes) are data."""
+    arr = np.asarray(x)
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: expected real numbers, got an array of dtype {arr.dtype}")
+    return arr.astype(np.float64)
+
+
 def _as_list(x, name: str, dim: int) -> list[np.ndarray]:
     if isinstance(x, (list, tuple)):
-        seqs = [np.asarray(s, dtype=np.float64) for s in x]
+        seqs = [_real(s, f"{name}[{i}]") for i, s in enumerate(x)]
     else:
-        arr = np.asarray(x, dtype=np.float64)
+        arr = _real(x, name)
         if arr.ndim == 2:
             seqs = [arr]
         elif arr.ndim == 3:
@@ -167,8 +175,9 @@ def as_batch(obs, act=None, *, obs_dim: int, act_dim: int, min_length: int = 1,
                 raise ValueError("obs: the Dataset has non-zero actions but the model has "
                                  "act_dim=0")
             act = None
-    if act_dim == 0 and isinstance(act, np.ndarray | jax.Array) and act.ndim >= 2 \
-            and act.shape[-1] == 0:
+    if act_dim == 0 and act is not None and all(
+            np.ndim(a) >= 2 and np.shape(a)[-1] == 0
+            for a in (act if isinstance(act, (list, tuple)) else [act])):
         act = None  # zero-width actions are no actions
     obs_l = _as_list(obs, "obs", obs_dim)
     if act is None:
@@ -191,8 +200,9 @@ def as_batch(obs, act=None, *, obs_dim: int, act_dim: int, min_length: int = 1,
         if lens.shape != (len(obs_l),) or not np.issubdtype(lens.dtype, np.integer):
             raise ValueError(f"lengths: expected an integer array of shape ({len(obs_l)},), got "
                              f"{lens.dtype} of shape {lens.shape}")
-        if np.any(lens > max(len(o) for o in obs_l)):
-            raise ValueError("lengths: a length exceeds the padded sequence length")
+        for i, (n, o) in enumerate(zip(lens, obs_l, strict=True)):
+            if n > len(o):
+                raise ValueError(f"lengths[{i}]: {int(n)} exceeds obs[{i}]'s {len(o)} steps")
     if np.any(lens < min_length):
         i = int(np.argmin(lens))
         raise ValueError(

@@ -156,7 +156,9 @@ def nmse(obs, pred, lengths, horizons, first_start: int):
             y, yhat = obs[n, starts + h], pred[n, starts, h - 1]
             spread = np.sum((y - y.mean(0)) ** 2)
             if spread == 0:
-                raise ValueError(f"obs[{n}]: the forecast targets at horizon {h} are constant, "
-                                 "so the NMSE (normalised by their variance) is undefined")
+                which = ("there is one forecast target" if starts.size == 1 else
+                         "the forecast targets are constant")
+                raise ValueError(f"obs[{n}]: at horizon {h} {which}, so the NMSE (normalised by "
+                                 "their variance) is undefined")
             out[n, j] = np.sum((y - yhat) ** 2) / spread
     return out

@@ -268,7 +268,7 @@ def _unpack(name: str, obs, act):
     if hasattr(obs, "obs") and hasattr(obs, "act"):
         if act is not None:
             raise ValueError(f"{name}: a Dataset brings its own actions; pass act=None")
-        return obs.obs, obs.act
+        return obs, None  # each model's batch takes it (a ball's zero actions dropped)
     if obs is None:
         raise ValueError(f"{name}: expected sequences, got None")
     return obs, act

@@ -61,22 +61,31 @@ class Task:
     # entry; an entry stored with another value is recomputed.
     clip: float | None = 1.0
     # every model's forecast states also stay inside the system's state limits
-    # (hp.envs.limits: the velocity clips, cos and sin in [-1, 1]): a rollout then saturates
-    # where the system does. Chosen on the 20 independent draws of benchmarks/bench_bounds.py
-    # (on if the mean h = 25 NMSE falls and h = 1 does not rise): on in the trig spaces and in
-    # cart-pole joint; off in pendulum joint, where the angle wraps at +-pi rather than
-    # saturating and the box raised the error from h = 5 on (benchmarks/README.md). Stored
-    # with each entry; an entry stored with another value is recomputed.
+    # (hp.envs.limits: the velocity clips, cos and sin in [-1, 1], the joint angle wrapped into
+    # [-pi, pi) as the observation is): a rollout then saturates where the system does and
+    # wraps where the observation does. Chosen on the 20 independent draws of
+    # benchmarks/bench_bounds.py (on if the mean h = 25 NMSE falls and h = 1 does not rise):
+    # on in every space (benchmarks/README.md; in pendulum joint, while the box clipped the
+    # angle at +-pi instead of wrapping it, the rule turned it off). Stored with each entry
+    # (:meth:`limits_tag`); an entry stored with another value is recomputed.
     limits: bool = False
 
     def bounds(self):
         """The forecast ``bounds`` of every model: the system's limits, or None."""
         return envs.limits(self.env, self.observation) if self.limits else None
 
+    def limits_tag(self):
+        """What an entry stores of its bounds: False (none), True (the limits, a plain box) or
+        "wrapped" (the limits with periodic angles; entries stored as True before the angles
+        wrapped are recomputed)."""
+        if not self.limits:
+            return False
+        return "wrapped" if np.any(self.bounds().periodic) else True
+
 
 TASKS = {
     "ball": Task("ball", "joint", 150, (1, 20, 40, 60, 80, 100), hidden=16, gp=False, act=False),
-    "pendulum-joint": Task("pendulum", "joint", 250),
+    "pendulum-joint": Task("pendulum", "joint", 250, limits=True),
     "pendulum-trig": Task("pendulum", "trig", 250, shrinkage=50.0, limits=True),
     "cartpole-joint": Task("cartpole", "joint", 250, limits=True),
     "cartpole-trig": Task("cartpole", "trig", 250, shrinkage=50.0, limits=True),
@@ -171,7 +180,7 @@ def stale(entry: dict, task: str) -> bool:
     """Scored with other forecast bounds than the task's (:attr:`Task.clip`,
     :attr:`Task.limits`), or before a bound existed: the next run recomputes it."""
     t = TASKS[task]
-    return entry.get("clip") != t.clip or entry.get("limits", False) != t.limits
+    return entry.get("clip") != t.clip or entry.get("limits", False) != t.limits_tag()
 
 
 def simulator(task: str, protocol: Protocol, test=None) -> dict:
@@ -299,7 +308,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
             eval_s.append(time.perf_counter() - t1)
     entry = {
         "model": LABELS[model], "key": model, "size": int(size),
-        "num_params": int(fits[0].num_params), "clip": t.clip, "limits": t.limits,
+        "num_params": int(fits[0].num_params), "clip": t.clip, "limits": t.limits_tag(),
         "fit_seconds": fit_s, "fit_compile_seconds": c_fit[0],
         "eval_seconds_first": eval_s[0], "eval_compile_seconds": c_eval[0],
         "eval_seconds_median": float(np.median(eval_s[1:] if len(eval_s) > 1 else eval_s)),
