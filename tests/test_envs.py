@@ -98,6 +98,9 @@ def test_local_reset_hangs_down(name):
     data = random_rollouts(name, seed=1, num_rollouts=8, num_steps=2, init="local")
     th0 = data.state[:, 0, 0 if name == "pendulum" else 1]
     assert np.all((th0 >= th_lo) & (th0 <= th_hi))
+    same = random_rollouts(name, seed=np.int64(1), num_rollouts=8, num_steps=2, init="local")
+    np.testing.assert_array_equal(same.obs, data.obs)  # a numpy integer is an int seed
+    assert same.meta["seed"] == 1 and type(same.meta["seed"]) is int
 
 
 def test_reset_with_given_state():
@@ -279,6 +282,8 @@ def test_the_deterministic_step_stays_within_the_limits(system):
             assert np.isclose(obs[:, -1].max(), high[-1]) and np.isclose(obs[:, -1].min(), low[-1])
     with pytest.raises(ValueError, match="observation"):
         hybrid_ppl.envs.limits(system.NAME, "polar")
+    with pytest.raises(ValueError, match="params"):
+        hybrid_ppl.envs.limits(system.NAME, params={"max_speed": 1.0})
 
 
 def test_trig_observation_and_deterministic_transitions():

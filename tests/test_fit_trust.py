@@ -238,6 +238,7 @@ def test_a_component_the_conjugate_m_step_ignores_is_refused():
         (lambda o, a: Neural(activation="banana"), "activation"),
         (lambda o, a: SPEC.fit(o, a, lengths=np.full(4, 30.0), progress=False), "lengths"),
         (lambda o, a: hp.fit_em_many(SPEC, [], progress=False), "datasets"),
+        (lambda o, a: hp.fit_em_many(SPEC, [(o,)], progress=False), "datasets"),
     ],
 )
 def test_bad_input_is_a_value_error_naming_the_argument(call, match):

@@ -7,6 +7,7 @@ import dataclasses
 import math
 import warnings
 
+import arviz as az
 import numpy as np
 import pytest
 from scipy.special import logsumexp
@@ -19,6 +20,7 @@ from hybrid_ppl.selection import (
     compare_models,
     num_free_params,
     plot_comparison,
+    posterior_scores,
     waic,
 )
 
@@ -158,6 +160,10 @@ def test_bad_input_raises_value_error(three_regimes):
     with pytest.raises(ValueError, match="fits"):  # a posterior of other data
         tree = three_regimes["tree"]
         compare_models({"a": (fits["K=3"], tree)}, train[:2])
+    with pytest.raises(ValueError, match="at least 25"):  # too few draws for PSIS
+        ll = np.random.default_rng(0).normal(size=(1, 20, 4))
+        posterior_scores(az.from_dict({"posterior": {"a": np.zeros((1, 20))},
+                                       "log_likelihood": {"trajectory": ll}}))
     with pytest.raises(ValueError, match="obs"):
         compare_models(fits, np.zeros((2, 10, 3)))
     with pytest.raises(ValueError, match="criterion"):

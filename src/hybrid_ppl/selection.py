@@ -170,6 +170,9 @@ def posterior_scores(tree, num_sequences: int | None = None, name="tree") -> dic
                          f"sequences")
     if not np.all(np.isfinite(ll)):
         raise ValueError(f"fits: the DataTree of {name!r} has non-finite log likelihoods")
+    if ll.shape[0] * ll.shape[1] < 25:  # PSIS fits its tail to min(S / 5, 3 sqrt(S)) >= 5 draws
+        raise ValueError(f"fits: the DataTree of {name!r} has {ll.shape[0] * ll.shape[1]} "
+                         "posterior draws; PSIS-LOO needs at least 25")
     loo = az.loo(tree, var_name="trajectory")
     return {"loo": float(loo.elpd), "loo_se": float(loo.se), "p_loo": float(loo.p),
             "pareto_k_max": float(np.max(np.asarray(loo.pareto_k))), **waic(ll)}

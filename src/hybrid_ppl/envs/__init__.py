@@ -60,7 +60,7 @@ def limits(env, observation: str = "joint", params=None) -> Box:
     For forecasts that respect them: ``fit.forecast(..., bounds=hp.envs.limits("pendulum",
     "trig"))``."""
     system = get_system(env)
-    return system.limits(system.Params() if params is None else params, observation)
+    return system.limits(base.check_params(system, params), observation)
 
 
 def register() -> list[str]:

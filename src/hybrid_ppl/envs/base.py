@@ -19,6 +19,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 OBSERVATIONS = ("joint", "trig")
 
@@ -74,10 +75,10 @@ def step_keys(steps_key: jax.Array, t) -> tuple[jax.Array, jax.Array]:
 
 def base_key(seed) -> jax.Array:
     """A JAX key from an int seed (or a key, returned unchanged)."""
-    if isinstance(seed, (int,)) and not isinstance(seed, bool):
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
         if seed < 0:
             raise ValueError(f"seed must be a non-negative int or a jax key, got {seed}")
-        return jax.random.key(seed)
+        return jax.random.key(int(seed))
     if isinstance(seed, jax.Array):
         return seed
     raise ValueError(f"seed must be a non-negative int or a jax key, got {type(seed).__name__}")

@@ -106,6 +106,9 @@ def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int =
     if not isinstance(datasets, (list, tuple)) or not datasets:
         raise ValueError("datasets: expected a non-empty list of (obs, act) pairs or Datasets")
     pairs = [(x, None) if hasattr(x, "obs") else tuple(x) for x in datasets]
+    if any(len(p) != 2 for p in pairs):
+        raise ValueError("datasets: expected (obs, act) pairs or Datasets, got a tuple of "
+                         f"{sorted({len(p) for p in pairs} - {2})} elements")
     batches = [spec.batch(o, a) for o, a in pairs]
     shapes = {(b.obs.shape, b.act.shape) for b in batches}
     if len(shapes) != 1:
