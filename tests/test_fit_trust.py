@@ -7,6 +7,7 @@ import logging
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import jax
 import jax.monitoring
@@ -259,8 +260,31 @@ def test_forecast_arguments_are_checked(small_fit):
     with pytest.raises(ValueError, match="horizon"):
         fit.forecast(obs, act, horizon=40)  # no target left in 40-step sequences
     const = np.ones_like(obs)
-    with pytest.raises(ValueError, match="obs\\[0\\]: the forecast targets .* constant"):
+    with pytest.raises(ValueError, match=r"obs\[0\]: at horizon 1 the forecast targets are"):
         fit.nmse(const, act, horizons=[1])
+
+
+def test_an_absolute_ridge_that_is_not_negligible_warns_and_a_relative_one_is_unit_free():
+    """The default ridge (``weight_precision`` 1e-6 in the data's units) shrinks the dynamics of
+    data in small units towards zero: the fit warns, naming the fix. The relative ridge (each
+    feature's own mean square) gives the same forecasts in units 1e4 times smaller."""
+    obs, act = _toy(seed=2)
+    with pytest.warns(UserWarning, match="ridge='relative'"):
+        shrunk = hp.ARHMM(2, 2, 1).fit(obs * 1e-4, act, num_iters=20, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plain = hp.ARHMM(2, 2, 1).fit(obs, act, num_iters=20, progress=False)
+    assert shrunk.nmse(obs * 1e-4, act, horizons=[1])[1] > 2 * plain.nmse(obs, act, [1])[1]
+    spec = hp.ARHMM(2, 2, 1, dynamics=hp.AutoRegressive(
+        prior=dataclasses.replace(hp.AutoRegressive().prior, ridge="relative")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        big = spec.fit(obs, act, num_iters=20, progress=False)
+        small = spec.fit(obs * 1e-4, act, num_iters=20, progress=False)
+    np.testing.assert_allclose(small.nmse(obs * 1e-4, act, horizons=[5])[5],
+                               big.nmse(obs, act, horizons=[5])[5], rtol=1e-3)
+    np.testing.assert_allclose(small.params["dyn_weights"][..., :2],
+                               big.params["dyn_weights"][..., :2], rtol=1e-2, atol=1e-3)
 
 
 def test_a_dataset_is_accepted_as_data():

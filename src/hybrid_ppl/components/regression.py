@@ -6,14 +6,17 @@ with the matrix-normal / inverse-Wishart prior
 
     Sigma_k ~ IW(nu, psi I),   nu = D + noise_dof          (noise="full")
     sigma2_kd ~ InvGamma(noise_dof / 2, psi / 2)           (noise="diag")
-    W_k | Sigma_k ~ MN(M0, Sigma_k, P^-1),   P = weight_precision I + shrinkage G
+    W_k | Sigma_k ~ MN(M0, Sigma_k, P^-1),   P = weight_precision R + shrinkage G
 
 where ``M0 (D, F)`` and ``G (F, F)`` come from ONE least-squares fit pooled over all the data
 (:class:`PooledFit`: its weights and the mean of X X^T) when ``shrinkage > 0``, and ``M0 = 0``
 otherwise. ``shrinkage`` is a number of pseudo-observations spread like the data and explained
 by the pooled fit (a Zellner-style g-prior): a regime keeps its own dynamics where it has data
 and falls back to the pooled fit in the directions it has not seen, which is what keeps its
-forecasts sane outside its own training region.
+forecasts sane outside its own training region. The ridge ``R`` is ``I`` (``ridge="absolute"``,
+the default: in the data's units) or ``diag(G)`` (``"relative"``: in each feature's own mean
+square, so the fit does not depend on the units; :func:`check_ridge` warns where the absolute
+one is not negligible against the data).
 
 This block is shared by the initial-state Gaussian (X = [1]), the auto-regressive dynamics
 (X = [x_{t-1}, ..., x_{t-L}, u_{t-1}, 1]) and the feedback controls (X = [phi(x_t), ..., 1]).
@@ -32,11 +35,13 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import numpyro
 import numpyro.distributions as dist
 from numpyro import handlers
@@ -100,6 +105,21 @@ def pooled_fit(X, y, mask, rounds: int = 2) -> PooledFit:
     return PooledFit(W, gram, jnp.maximum(jnp.min(var), 1e-30))
 
 
+def check_ridge(prior, pooled: PooledFit, num_steps: int, name: str = "dynamics") -> None:
+    """Warn where an absolute ridge (``weight_precision``) holds more than 0.1 % of the data's
+    weight on some feature, ``weight_precision > 1e-3 num_steps G_jj``: data in small units
+    (or few steps), whose dynamics the prior would then shrink towards zero."""
+    if getattr(prior, "ridge", None) != "absolute":
+        return
+    diag = np.asarray(jax.device_get(jnp.diag(pooled.gram)))
+    weak = (diag > 0) & (prior.weight_precision > 1e-3 * num_steps * diag)
+    if np.any(weak):
+        warnings.warn(f"{name}: the ridge weight_precision={prior.weight_precision:g} is not "
+                      f"negligible against the data on features {np.flatnonzero(weak).tolist()} "
+                      f"(mean squares {diag[weak].tolist()} over {num_steps} steps); rescale the "
+                      "data or use GaussianRegression(ridge='relative')", stacklevel=3)
+
+
 @dataclass(frozen=True)
 class GaussianRegression:
     """Prior settings of a per-state linear-Gaussian regression.
@@ -113,6 +133,8 @@ class GaussianRegression:
         noise: "full" covariance or "diag"onal variances.
         shrinkage: pseudo-observations of the pooled fit every regime's weights are shrunk to
             (0: none, the prior mean is 0).
+        ridge: "absolute" (``weight_precision I``) or "relative" (``weight_precision
+            diag(G)``, each feature's own mean square: independent of the data's units).
 
     A relative noise prior and shrinkage need the data statistics, a :class:`PooledFit`
     passed as ``pooled`` to ``sample``/``m_step``/``init`` (``Design.pooled``).
@@ -123,10 +145,13 @@ class GaussianRegression:
     noise_dof: float = 2.0
     noise: Literal["full", "diag"] = "full"
     shrinkage: float = 0.0
+    ridge: Literal["absolute", "relative"] = "absolute"
 
     def __post_init__(self):
         if self.noise not in ("full", "diag"):
             raise ValueError(f"noise: expected 'full' or 'diag', got {self.noise!r}")
+        if self.ridge not in ("absolute", "relative"):
+            raise ValueError(f"ridge: expected 'absolute' or 'relative', got {self.ridge!r}")
         if not (is_real(self.shrinkage) and self.shrinkage >= 0):
             raise ValueError(f"shrinkage: expected a finite number >= 0, got {self.shrinkage!r}")
         for name in ("weight_precision", "noise_dof", "noise_scale"):
@@ -141,7 +166,7 @@ class GaussianRegression:
     @property
     def relative(self) -> bool:
         """Whether the prior needs the data statistics (:class:`PooledFit`)."""
-        return self.noise_scale is None or self.shrinkage > 0
+        return self.noise_scale is None or self.shrinkage > 0 or self.ridge == "relative"
 
     def psi(self, pooled: PooledFit | None = None):
         """The prior scale of the noise: ``noise_scale``, or relative to ``pooled.noise``."""
@@ -155,6 +180,12 @@ class GaussianRegression:
     def weight_prior(self, pooled: PooledFit | None, out_dim: int, in_dim: int):
         """The weights' prior mean ``M0 (D, F)`` and column precision ``P (F, F)``."""
         P = self.weight_precision * jnp.eye(in_dim)
+        if self.ridge == "relative":
+            if pooled is None:
+                raise ValueError("pooled: a relative ridge needs the data's pooled fit "
+                                 "(Design.pooled)")
+            scale = jnp.diag(pooled.gram)
+            P = P * jnp.where(scale > 0, scale, 1.0)
         if not self.shrinkage:
             return jnp.zeros((out_dim, in_dim)), P
         if pooled is None:

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..components.regression import check_ridge
 from ..config import require_x64
 from ..data import Standardization, is_int
 from ..model import RARHMM, compiled_design
@@ -55,6 +56,13 @@ def init_params_of(spec: RARHMM, init) -> tuple[dict | None, Standardization | N
     return {k: jnp.asarray(v, float) for k, v in init.items()}, stats
 
 
+def _check_ridge(spec: RARHMM, d) -> None:
+    """:func:`~hybrid_ppl.components.regression.check_ridge` of the dynamics prior."""
+    prior = getattr(spec.dynamics, "prior", None)
+    if prior is not None:
+        check_ridge(prior, d.pooled, int(np.sum(np.asarray(d.dyn_mask))))
+
+
 def _setup(spec: RARHMM, obs, act, lengths, init):
     """``(design, init params)`` for a fit of ``spec`` to data (the design carries the input
     standardisation: the data's own, or an init FitResult's)."""
@@ -65,7 +73,9 @@ def _setup(spec: RARHMM, obs, act, lengths, init):
     if params is None and spec.num_states > transitions:
         raise ValueError(f"num_states: {spec.num_states} regimes but the data hold only "
                          f"{transitions} transitions")
-    return compiled_design(spec)(batch, stats), params
+    d = compiled_design(spec)(batch, stats)
+    _check_ridge(spec, d)
+    return d, params
 
 
 def fit_em(spec: RARHMM, obs, act=None, *, num_iters: int = 100, restarts: int = 1,
@@ -114,7 +124,10 @@ def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int =
     if len(shapes) != 1:
         raise ValueError(f"datasets: all datasets must have the same shapes, got {sorted(shapes)}")
     design = compiled_design(spec)
-    d = jax.tree.map(lambda *x: np.stack(x), *[design(b) for b in batches])  # host-side
+    designs = [design(b) for b in batches]
+    for one in designs:
+        _check_ridge(spec, one)
+    d = jax.tree.map(lambda *x: np.stack(x), *designs)  # host-side
     runs = run_em_many(spec, d, num_iters=num_iters, restarts=restarts, seed=seed, tol=tol,
                        chunk=chunk, progress=progress)
     return [FitResult(spec=spec, params=r.params, history=r.history, method="em",
