@@ -240,6 +240,9 @@ def test_a_component_the_conjugate_m_step_ignores_is_refused():
         (lambda o, a: SPEC.fit(o, a, lengths=np.full(4, 30.0), progress=False), "lengths"),
         (lambda o, a: hp.fit_em_many(SPEC, [], progress=False), "datasets"),
         (lambda o, a: hp.fit_em_many(SPEC, [(o,)], progress=False), "datasets"),
+        (lambda o, a: SPEC.fit(o.copy() * [1, 0], a, progress=False), r"obs: columns \[1\]"),
+        (lambda o, a: hp.fit_em_many(SPEC, [(o, a), (np.ones_like(o), a)], progress=False),
+         r"datasets\[1\]: columns \[0, 1\] are constant"),
     ],
 )
 def test_bad_input_is_a_value_error_naming_the_argument(call, match):

@@ -63,12 +63,24 @@ def _check_ridge(spec: RARHMM, d) -> None:
         check_ridge(prior, d.pooled, int(np.sum(np.asarray(d.dyn_mask))))
 
 
+def _check_varies(batch, name: str = "obs") -> None:
+    """A fit needs every observed coordinate to vary: a constant one has zero noise, and every
+    regime's noise covariance would collapse onto it."""
+    valid = np.asarray(batch.valid)
+    x = np.asarray(batch.obs)[valid]  # (steps, D)
+    const = np.flatnonzero(np.ptp(x, axis=0) == 0)
+    if const.size:
+        raise ValueError(f"{name}: columns {const.tolist()} are constant over the data; a fit "
+                         "needs every observed coordinate to vary (drop them)")
+
+
 def _setup(spec: RARHMM, obs, act, lengths, init):
     """``(design, init params)`` for a fit of ``spec`` to data (the design carries the input
     standardisation: the data's own, or an init FitResult's)."""
     require_x64()
     params, stats = init_params_of(spec, init)
     batch = spec.batch(obs, act, lengths)
+    _check_varies(batch)
     transitions = int(np.sum(np.asarray(batch.lengths) - 1))
     if params is None and spec.num_states > transitions:
         raise ValueError(f"num_states: {spec.num_states} regimes but the data hold only "
@@ -120,6 +132,8 @@ def fit_em_many(spec: RARHMM, datasets, *, num_iters: int = 100, restarts: int =
         raise ValueError("datasets: expected (obs, act) pairs or Datasets, got a tuple of "
                          f"{sorted({len(p) for p in pairs} - {2})} elements")
     batches = [spec.batch(o, a) for o, a in pairs]
+    for i, b in enumerate(batches):
+        _check_varies(b, f"datasets[{i}]")
     shapes = {(b.obs.shape, b.act.shape) for b in batches}
     if len(shapes) != 1:
         raise ValueError(f"datasets: all datasets must have the same shapes, got {sorted(shapes)}")
