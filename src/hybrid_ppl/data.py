@@ -54,7 +54,7 @@ class Box(NamedTuple):
 
     low: jax.Array
     high: jax.Array
-    periodic: jax.Array
+    periodic: jax.Array | None
 
     def apply(self, x):
         """``x (..., D)`` clipped into the box, periodic columns wrapped."""
