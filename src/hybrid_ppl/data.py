@@ -18,6 +18,13 @@ def is_int(value, low: int) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
 
 
+def is_real(value) -> bool:
+    """A finite real number (not a bool): the check behind every scale, rate, tolerance and
+    prior setting."""
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, bool) and bool(np.isfinite(value)))
+
+
 class Standardization(NamedTuple):
     """Per-column statistics of the transition inputs ``[x, u]`` over the training data:
     ``loc (D+U,)``, ``scale (D+U,)`` and the range ``low, high (D+U,)``.

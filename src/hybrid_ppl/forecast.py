@@ -35,14 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import inference
-from .data import Box, is_int
+from .data import Box, is_int, is_real
 from .model import RARHMM, Design
 
 
 def check_clip(clip) -> float | None:
     """``clip`` validated (None or a finite number >= 0), as a float for the compiled programs."""
-    if clip is not None and not (isinstance(clip, (int, float)) and not isinstance(clip, bool)
-                                 and np.isfinite(clip) and clip >= 0):
+    if clip is not None and not (is_real(clip) and clip >= 0):
         raise ValueError(f"clip: expected None or a finite number >= 0, got {clip!r}")
     return None if clip is None else float(clip)
 

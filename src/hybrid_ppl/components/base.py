@@ -35,11 +35,9 @@ all a latent-variable M-step such as the Student-t noise's scale weights needs).
 
 from __future__ import annotations
 
-import math
 from typing import Any, ClassVar, Literal, NamedTuple, Protocol, runtime_checkable
 
 import jax
-import numpy as np
 
 Params = dict  # {site name: array}
 
@@ -240,13 +238,6 @@ def check_roles(spec) -> None:
             raise ValueError(f"{role}: expected {example} or another component with the "
                              f"members of components.base.{protocol.__name__}, got "
                              f"{type(c).__name__}")
-
-
-def is_real(value) -> bool:
-    """A finite real number (not a bool): the check behind every scale, rate and prior
-    setting of a component."""
-    return (isinstance(value, (int, float, np.integer, np.floating))
-            and not isinstance(value, bool) and math.isfinite(value))
 
 
 # ---- site dims ------------------------------------------------------------------------------

@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 
-from .base import is_real, register_site_dims
+from ..data import is_real
+from .base import register_site_dims
 from .regression import GaussianRegression, m_step_route
 
 _PREFIX = "init"

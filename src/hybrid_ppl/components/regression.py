@@ -49,8 +49,8 @@ from numpyro.distributions.transforms import biject_to
 from numpyro.infer import init_to_median
 from numpyro.infer.util import log_density
 
+from ..data import is_real
 from ..optim import lbfgs_step
-from .base import is_real
 
 _LOG_2PI = math.log(2.0 * math.pi)
 

@@ -31,9 +31,9 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.infer.util import log_density
 
-from ..data import is_int
+from ..data import is_int, is_real
 from ..optim import lbfgs_step
-from .base import TransitionStats, is_real, register_site_dims
+from .base import TransitionStats, register_site_dims
 from .features import monomials, num_monomials
 
 register_site_dims({"trans_source_weights": ("state", "state_to", "trans_feature")})

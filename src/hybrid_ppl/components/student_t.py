@@ -32,8 +32,7 @@ import numpyro.distributions as dist
 from jax.scipy.special import gammaln
 from numpyro.infer.util import log_density
 
-from ..data import is_int
-from .base import is_real
+from ..data import is_int, is_real
 from .dynamics import _PREFIX, AutoRegressive
 
 

@@ -26,8 +26,8 @@ import optax
 from numpyro.contrib.module import random_flax_module
 from numpyro.infer.util import log_density
 
-from ..data import is_int
-from .base import TransitionStats, is_real, register_site_dims
+from ..data import is_int, is_real
+from .base import TransitionStats, register_site_dims
 from .features import monomials, num_monomials
 
 register_site_dims({

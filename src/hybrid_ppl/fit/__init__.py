@@ -8,7 +8,7 @@ import numpy as np
 
 from ..components.regression import check_ridge
 from ..config import require_x64
-from ..data import Standardization, is_int
+from ..data import Standardization, is_int, is_real
 from ..model import RARHMM, compiled_design
 from .em import _kmeans, check_m_steps, kmeans_init, run_em, run_em_many
 from .ensemble import Ensemble, fit_ensemble
@@ -29,8 +29,7 @@ def _check_budget(num_iters, restarts, seed, tol, chunk):
     _check_int("restarts", restarts, 1)
     _check_int("seed", seed, 0)
     _check_int("chunk", chunk, 1)
-    if not (isinstance(tol, (int, float, np.floating)) and not isinstance(tol, bool)
-            and np.isfinite(tol) and tol >= 0):
+    if not (is_real(tol) and tol >= 0):
         raise ValueError(f"tol: expected a finite number >= 0, got {tol!r}")
 
 

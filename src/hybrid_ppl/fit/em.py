@@ -20,7 +20,6 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import inference
-from ..components.base import is_real
 from ..components.regression import overrides_below
 from ..config import require_x64
 from ..model import RARHMM, Design
@@ -230,8 +229,6 @@ def run_em_many(spec: RARHMM, d: Design, *, num_iters: int = 100, restarts: int 
 def _run(spec, d, *, many, num_iters=100, restarts=1, seed=0, tol=1e-7, chunk=10,
          init_params=None, progress=True) -> list[EMFit]:
     require_x64()
-    if not (is_real(tol) and tol >= 0):  # a bool is no tolerance
-        raise ValueError(f"tol: expected a finite number >= 0, got {tol!r}")
     S = d.obs.shape[0] if many else 1
     lead = (S, restarts) if many else (restarts,)
     # the same restart keys for every dataset: each fit equals fit_em on its dataset alone

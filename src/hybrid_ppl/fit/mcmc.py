@@ -35,8 +35,7 @@ from numpyro.infer.util import (
     unconstrain_fn,
 )
 
-from ..components.base import is_real
-from ..data import is_int
+from ..data import is_int, is_real
 from ..model import RARHMM
 from .relabel import relabel_attrs, relabel_draws
 from .result import to_datatree
