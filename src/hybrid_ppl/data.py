@@ -71,6 +71,16 @@ class Box(NamedTuple):
                                                              1.0))
         return jnp.where(self.periodic, wrapped, jnp.clip(x, self.low, self.high))
 
+    def increment(self, x, x_next):
+        """``x_next - x (..., D)``, periodic columns' the short way round, in ``[-P/2, P/2)``
+        (``P = high - low``): the step a model of the dynamics sees, without the jump of a
+        wrapped angle by ``P`` (the baselines' targets when fitted with a periodic box)."""
+        d = x_next - x
+        if self.periodic is None:
+            return d
+        period = jnp.where(self.periodic, self.high - self.low, 1.0)
+        return jnp.where(self.periodic, jnp.mod(d + period / 2, period) - period / 2, d)
+
     def mean(self, x, axis: int = 0):
         """The mean of ``x`` over ``axis``, circular in the periodic columns (the angle of the
         mean unit vector): how an ensemble averages forecasts of an angle that wraps."""

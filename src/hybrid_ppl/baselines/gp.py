@@ -10,7 +10,10 @@ an ARD RBF kernel (``tinygp.transforms.Linear`` holding the inverse length scale
 around ``kernels.ExpSquared``), signal variance ``a_d``, noise variance ``n_d >= min_noise``.
 Rules, and why (measured on the protocol's data; numbers in the commit adding this file):
 
-* **Targets**: the next observation itself, never a wrapped difference. ``m_d`` is fixed
+* **Targets**: the next observation itself; fitted with the system's box
+  (``fit_many(..., bounds=hp.envs.limits(...))``) a periodic column's is unwrapped, ``x_t``
+  plus the increment taken the short way round (no jump of 2 pi where the angle wraps), and the
+  fits forecast inside that box. ``m_d`` is fixed
   beforehand by least squares on all training pairs; ``s_d`` is the residual's standard
   deviation, so every GP sees unit-variance targets. ``mean="linear"`` (default, ``m = A v + c``:
   the GP models what a linear model misses) is never far from the best of the three on the four
@@ -53,7 +56,7 @@ from tinygp import GaussianProcess, kernels, transforms
 
 from .. import forecast as _forecast
 from ..config import require_x64
-from ..data import bounded, is_int
+from ..data import Box, bounded, is_int
 from ..optim import lbfgs_step
 
 MEANS = ("linear", "constant", "delta")
@@ -175,10 +178,13 @@ def forecast_posterior(post: Posterior, obs, act, horizon: int,
 
 
 # ---- fitting ---------------------------------------------------------------------------------
-def pairs(obs, act):
-    """Training pairs of one dataset: ``V (N*(T-1), F)`` = ``[x_t, u_t]``, ``Y (N*(T-1), D)``."""
+def pairs(obs, act, box=None):
+    """Training pairs of one dataset: ``V (N*(T-1), F)`` = ``[x_t, u_t]``, ``Y (N*(T-1), D)``
+    the next observations (with a periodic ``box``, :class:`~hybrid_ppl.data.Box`: unwrapped,
+    ``x_t`` plus the increment taken the short way round)."""
     V = jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)
-    return V.reshape(-1, V.shape[-1]), obs[:, 1:].reshape(-1, obs.shape[-1])
+    Y = obs[:, 1:] if box is None else obs[:, :-1] + box.increment(obs[:, :-1], obs[:, 1:])
+    return V.reshape(-1, V.shape[-1]), Y.reshape(-1, obs.shape[-1])
 
 
 def mean_weights(Z, V, Y, loc, scale, mean: str) -> jax.Array:
@@ -283,10 +289,13 @@ class GP:
                                   and np.isfinite(m) and m >= 0):
             raise ValueError(f"clip_margin: expected None or a finite number >= 0, got {m!r}")
 
-    def fit_many(self, datasets, seed: int = 0) -> list[FittedGP]:
+    def fit_many(self, datasets, seed: int = 0, bounds=None) -> list[FittedGP]:
         """Fit every ``(obs (N, T, D), act (N, T, U))`` of ``datasets`` (all of one shape) in one
         compiled program. The hyperparameter subset depends on ``seed`` and the shapes only, so
-        a split's fit does not depend on the other splits."""
+        a split's fit does not depend on the other splits. ``bounds``: None or the box known
+        about the system, ``(low (D,), high (D,)[, periodic (D,)])``: a periodic column's
+        targets are unwrapped (:func:`pairs`), and the fits forecast inside the box unless told
+        another."""
         require_x64()
         if not isinstance(datasets, (list, tuple)) or not datasets:
             raise ValueError("datasets: expected a non-empty list of (obs, act) pairs")
@@ -301,30 +310,35 @@ class GP:
                 raise ValueError(f"datasets[{i}]: shapes {obs.shape}, {act.shape} differ from "
                                  f"datasets[0]'s {checked[0][0].shape}, {checked[0][1].shape}")
             checked.append((obs, act))
-        V, Y = jax.vmap(pairs)(jnp.asarray(np.stack([o for o, _ in checked])),
-                               jnp.asarray(np.stack([a for _, a in checked])))
+        box = _forecast.check_bounds(bounds, checked[0][0].shape[-1])
+        V, Y = jax.vmap(pairs, (0, 0, None))(
+            jnp.asarray(np.stack([o for o, _ in checked])),
+            jnp.asarray(np.stack([a for _, a in checked])),
+            None if box is None or box.periodic is None else box)
         P = V.shape[1]
         sub = (np.sort(np.random.default_rng(seed).choice(P, self.subset, replace=False))
                if self.subset < P else np.arange(P))
         post, hist = fit_posteriors(V, Y, jnp.asarray(sub), self.mean, self.steps,
                                     float(self.min_noise))
         hist = np.asarray(hist)
-        return [FittedGP(self, jax.tree.map(lambda a, i=i: a[i], post), hist[i])
+        return [FittedGP(self, jax.tree.map(lambda a, i=i: a[i], post), hist[i], box)
                 for i in range(len(checked))]
 
-    def fit(self, obs, act, seed: int = 0) -> FittedGP:
-        """One dataset: ``fit_many([(obs, act)], seed)[0]``."""
-        return self.fit_many([(obs, act)], seed)[0]
+    def fit(self, obs, act, seed: int = 0, bounds=None) -> FittedGP:
+        """One dataset: ``fit_many([(obs, act)], seed, bounds)[0]``."""
+        return self.fit_many([(obs, act)], seed, bounds)[0]
 
 
 @dataclass(frozen=True)
 class FittedGP:
     """A fitted split: ``spec`` (:class:`GP`), ``posterior`` (:class:`Posterior`), ``history``
-    ``(D, steps)`` the subset's log marginal likelihood per pair along L-BFGS."""
+    ``(D, steps)`` the subset's log marginal likelihood per pair along L-BFGS, ``bounds`` the
+    box it was fitted with (or None: its forecasts' default)."""
 
     spec: GP
     posterior: Posterior
     history: np.ndarray
+    bounds: Box | None = None
 
     @property
     def obs_dim(self) -> int:
@@ -369,10 +383,9 @@ class FittedGP:
 
     def forecast(self, obs, act, horizon: int = 1, bounds=None) -> np.ndarray:
         """``(N, T, H, D)``; ``[n, t, h-1]`` predicts ``x_{t+h}`` from ``obs[n, t]`` fed the
-        true ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. ``bounds``: None or ``(low (D,),
-        high (D,)[, periodic (D,)])``, a box every forecast state is kept in besides the
-        training range (as
-        :meth:`hybrid_ppl.FitResult.forecast`)."""
+        true ``act[n, t : t+h]``; NaN where ``t + h > T - 1``. ``bounds``: None (the fit's own,
+        :attr:`bounds`) or ``(low (D,), high (D,)[, periodic (D,)])``, a box every forecast state
+        is kept in besides the training range (as :meth:`hybrid_ppl.FitResult.forecast`)."""
         require_x64()
         obs, act = _check_pair(obs, act, dims=(self.obs_dim, self.act_dim))
         if not is_int(horizon, 1):
@@ -380,7 +393,7 @@ class FittedGP:
         if horizon > obs.shape[1] - 1:
             raise ValueError(f"horizon: {horizon} steps ahead leaves no forecast target in "
                              f"sequences of {obs.shape[1]} steps")
-        bounds = _forecast.check_bounds(bounds, self.obs_dim)
+        bounds = self.bounds if bounds is None else _forecast.check_bounds(bounds, self.obs_dim)
         m = self.spec.clip_margin
         return np.asarray(forecast_posterior(self.posterior, jnp.asarray(obs), jnp.asarray(act),
                                              int(horizon), None if m is None else float(m),

@@ -21,7 +21,9 @@ Training (every family; ``spec.fit_many(datasets, seed)``):
 * Targets: ``"delta"`` (default) predicts the change ``x_{t+1} - x_t``, ``"next"`` ``x_{t+1}``
   itself. Measured on the 24-split protocol (benchmarks/bench_baselines.py) delta was better
   for every family on pendulum joint and trig and on cart-pole joint (h = 1 to 25), even though
-  the jump of ``wrap(theta)`` by 2 pi makes rare outlier targets in the joint spaces.
+  the jump of ``wrap(theta)`` by 2 pi makes rare outlier targets in the joint spaces. Fitted
+  with the system's box (``fit_many(..., bounds=hp.envs.limits(...))``), a periodic column's
+  change is taken the short way round (no jump), and the fits forecast inside that box.
 * The budget fits the study on a 2-core CPU (all 24 splits of one task, every size, including
   compilation: FNN grid ~1.5 min, RNN ~3.5 min, LSTM ~4.5 min): ``num_steps=None`` takes the
   family's steps for the width (``_STEPS``), fewer for the large widths, whose steps cost most.
@@ -65,7 +67,7 @@ import optax
 
 from .. import forecast as _forecast
 from ..config import require_x64
-from ..data import bounded, is_int
+from ..data import Box, bounded, is_int
 
 _ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "gelu": nn.gelu, "elu": nn.elu}
 _CELLS = {"simple": nn.SimpleCell, "lstm": nn.OptimizedLSTMCell}
@@ -148,9 +150,15 @@ def _inputs(norm: _Norm, x, u):
     return (jnp.concatenate([x, u], -1) - norm.inp.loc) / norm.inp.scale
 
 
-def _targets(target: str, obs):
-    """Training targets for steps ``t = 0 .. T-2`` of ``obs (..., T, D)``."""
-    return obs[..., 1:, :] - obs[..., :-1, :] if target == "delta" else obs[..., 1:, :]
+def _targets(target: str, obs, box=None):
+    """Training targets for steps ``t = 0 .. T-2`` of ``obs (..., T, D)``; with a periodic
+    ``box`` (:class:`~hybrid_ppl.data.Box`) the increment of a periodic column is taken the
+    short way round (``"next"``: ``x_t`` plus it, the next observation unwrapped)."""
+    x, nxt = obs[..., :-1, :], obs[..., 1:, :]
+    if box is None:
+        return nxt - x if target == "delta" else nxt
+    d = box.increment(x, nxt)
+    return d if target == "delta" else x + d
 
 
 def _next(target: str, norm: _Norm, x, y):
@@ -232,13 +240,18 @@ class _Spec:
                                          alpha=self.final_lr_fraction)
         return optax.chain(optax.clip_by_global_norm(self.clip_norm), optax.adam(lr))
 
-    def fit_many(self, datasets, seed: int = 0) -> list[NeuralFit]:
+    def fit_many(self, datasets, seed: int = 0, bounds=None) -> list[NeuralFit]:
         """Fit every dataset of ``datasets`` (a list of ``(obs (N,T,D), act (N,T,U))`` pairs of
-        the same shapes, or Datasets) in one compiled program; returns one fit per dataset."""
+        the same shapes, or Datasets) in one compiled program; returns one fit per dataset.
+        ``bounds``: None or the box known about the system, ``(low (D,), high (D,)[, periodic
+        (D,)])`` (:func:`hybrid_ppl.envs.limits`): a periodic column's targets are its wrapped
+        increments (:meth:`~hybrid_ppl.data.Box.increment`, no jump of a period where the
+        angle wraps), and the fits forecast inside the box unless told another."""
         require_x64()
         if not is_int(seed, 0):
             raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
         obs, act = _check_datasets(datasets)
+        box = _forecast.check_bounds(bounds, obs.shape[-1])
         N, T, _ = obs.shape[1:]
         spec = self.resolved()
         if N <= self.heldback:
@@ -249,12 +262,13 @@ class _Spec:
         dt, rng = self._dtype, np.random.default_rng(seed)
         params = _init_params(spec, obs.shape[-1], act.shape[-1], rng)
         draws = _schedule(spec, N - self.heldback, T, rng)
+        train_box = None if box is None or box.periodic is None else _cast(box, dt)
         params, norm, hist = _fit_splits(spec, jnp.asarray(obs, dt), jnp.asarray(act, dt),
-                                         params, draws)
+                                         params, draws, train_box)
         params, norm, hist = jax.device_get((params, norm, hist))
         return [NeuralFit(spec, jax.tree.map(lambda a, i=i: a[i], params),
                           jax.tree.map(lambda a, i=i: a[i], norm), hist[i], obs.shape[-1],
-                          act.shape[-1]) for i in range(obs.shape[0])]
+                          act.shape[-1], box) for i in range(obs.shape[0])]
 
 
 @dataclass(frozen=True)
@@ -321,11 +335,11 @@ class LSTM(_Recurrent):
 
 
 # ---- training ------------------------------------------------------------------------------
-def _norm(spec: _Spec, obs, act) -> _Norm:
+def _norm(spec: _Spec, obs, act, box=None) -> _Norm:
     """Statistics of the inputs at steps 0..T-2 and of the targets, from ``obs (N,T,D)``."""
     v = jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)
     x = obs.reshape(-1, obs.shape[-1])
-    return _Norm(_stats(v), _stats(_targets(spec.target, obs)), x.min(0), x.max(0))
+    return _Norm(_stats(v), _stats(_targets(spec.target, obs, box)), x.min(0), x.max(0))
 
 
 def _fnn_loss(net, norm: _Norm, params, x, u, y):
@@ -334,12 +348,12 @@ def _fnn_loss(net, norm: _Norm, params, x, u, y):
     return jnp.mean(((y - norm.out.loc) / norm.out.scale - pred) ** 2)
 
 
-def _seq_loss(spec: _Recurrent, net, norm: _Norm, params, obs, act):
+def _seq_loss(spec: _Recurrent, net, norm: _Norm, params, obs, act, box=None):
     """Teacher-forced loss over sequences ``obs (B, L+1, D)``, ``act (B, L+1, U)`` from zero
     state: the hidden state after step t predicts ``x_{t+1}``, t = 0..L-1."""
     v = jnp.moveaxis(_inputs(norm, obs[:, :-1], act[:, :-1]), 1, 0)  # (L, B, D+U)
     _, pred = jax.lax.scan(lambda c, vt: net.apply(params, c, vt), spec._carry(obs.shape[:1]), v)
-    y = (_targets(spec.target, obs) - norm.out.loc) / norm.out.scale  # (B, L, D)
+    y = (_targets(spec.target, obs, box) - norm.out.loc) / norm.out.scale  # (B, L, D)
     return jnp.mean((jnp.moveaxis(pred, 0, 1) - y) ** 2)
 
 
@@ -384,18 +398,18 @@ def _rounds(spec: _Spec) -> int:
     return -(-spec.num_steps // spec.eval_every)
 
 
-def _fit_one(spec: _Spec, obs, act, params, draws):
+def _fit_one(spec: _Spec, obs, act, params, draws, box=None):
     """Train on one dataset ``obs (N,T,D)``, ``act (N,T,U)`` from ``params`` with the mini-batch
-    ``draws`` of :func:`_schedule`; returns ``(best params, norm, held-back loss per evaluation
-    (R,), NaN after the stop)``."""
+    ``draws`` of :func:`_schedule` (targets :func:`_targets` with ``box``); returns ``(best
+    params, norm, held-back loss per evaluation (R,), NaN after the stop)``."""
     N, T, D = obs.shape
     U, n_tr = act.shape[-1], N - spec.heldback
     tr_obs, tr_act, ho_obs, ho_act = obs[:n_tr], act[:n_tr], obs[n_tr:], act[n_tr:]
-    norm = _norm(spec, tr_obs, tr_act)
+    norm = _norm(spec, tr_obs, tr_act, box)
     net = spec._module(D)
     if isinstance(spec, FNN):
         x, u = tr_obs[:, :-1].reshape(-1, D), tr_act[:, :-1].reshape(n_tr * (T - 1), U)
-        y = _targets(spec.target, tr_obs).reshape(-1, D)
+        y = _targets(spec.target, tr_obs, box).reshape(-1, D)
 
         def loss(p, i):
             return _fnn_loss(net, norm, p, x[i[0]], u[i[0]], y[i[0]])
@@ -403,15 +417,15 @@ def _fit_one(spec: _Spec, obs, act, params, draws):
         h_n = spec.heldback * (T - 1)
         held = partial(_fnn_loss, net, norm, x=ho_obs[:, :-1].reshape(h_n, D),
                        u=ho_act[:, :-1].reshape(h_n, U),
-                       y=_targets(spec.target, ho_obs).reshape(h_n, D))
+                       y=_targets(spec.target, ho_obs, box).reshape(h_n, D))
     else:
         steps = jnp.arange(min(spec.window, T - 1) + 1)
 
         def loss(p, i):
             s, t = i[0][:, None], i[1][:, None] + steps
-            return _seq_loss(spec, net, norm, p, tr_obs[s, t], tr_act[s, t])
+            return _seq_loss(spec, net, norm, p, tr_obs[s, t], tr_act[s, t], box)
 
-        held = partial(_seq_loss, spec, net, norm, obs=ho_obs, act=ho_act)
+        held = partial(_seq_loss, spec, net, norm, obs=ho_obs, act=ho_act, box=box)
 
     opt = spec._optimizer()
 
@@ -439,12 +453,12 @@ def _fit_one(spec: _Spec, obs, act, params, draws):
 
 
 @partial(jax.jit, static_argnames="spec")
-def _fit_splits(spec: _Spec, obs, act, params, draws):
+def _fit_splits(spec: _Spec, obs, act, params, draws, box=None):
     """``_fit_one`` on every dataset of ``obs (S,N,T,D)``, ``act (S,N,T,U)`` (the initial
-    ``params`` and the ``draws`` are shared): vmapped over groups of ``split_batch`` datasets,
-    the groups in sequence (``lax.map``), all in one program."""
+    ``params``, the ``draws`` and the ``box`` are shared): vmapped over groups of
+    ``split_batch`` datasets, the groups in sequence (``lax.map``), all in one program."""
     def one(oa):
-        return _fit_one(spec, *oa, params, draws)
+        return _fit_one(spec, *oa, params, draws, box)
 
     if spec.split_batch == 0 or spec.split_batch >= obs.shape[0]:
         return jax.vmap(one)((obs, act))
@@ -512,7 +526,8 @@ def _forecast_recurrent(spec: _Recurrent, params, norm: _Norm, obs, act, horizon
 @dataclass(frozen=True, eq=False)
 class NeuralFit:
     """A trained baseline: ``spec``, ``params`` (flax tree), ``norm`` (input / target
-    statistics), ``history`` (held-back loss per evaluation, NaN after the stop), sizes."""
+    statistics), ``history`` (held-back loss per evaluation, NaN after the stop), sizes, and
+    ``bounds`` (the box it was fitted with, or None: its forecasts' default)."""
 
     spec: _Spec
     params: Any = field(repr=False)
@@ -520,6 +535,7 @@ class NeuralFit:
     history: np.ndarray = field(repr=False)
     obs_dim: int
     act_dim: int
+    bounds: Box | None = field(default=None, repr=False)
 
     @property
     def num_params(self) -> int:
@@ -529,17 +545,17 @@ class NeuralFit:
     def forecast(self, obs, act=None, horizon: int = 1, bounds=None) -> np.ndarray:
         """``(N, T, H, D)`` forecasts: ``[n, t, h-1]`` predicts ``x_{t+h}`` from start t with
         the true ``u_t .. u_{t+h-1}``; NaN where ``t + h > T - 1``. ``act`` may be None when
-        the fit has no inputs. ``bounds``: None or ``(low (D,), high (D,)[, periodic (D,)])``, a
-        box every forecast state is kept in besides the training range (as
-        :meth:`hybrid_ppl.FitResult.forecast`)."""
+        the fit has no inputs. ``bounds``: None (the fit's own, :attr:`bounds`) or ``(low (D,),
+        high (D,)[, periodic (D,)])``, a box every forecast state is kept in besides the
+        training range (as :meth:`hybrid_ppl.FitResult.forecast`)."""
         require_x64()
         if not is_int(horizon, 1):
             raise ValueError(f"horizon: expected a positive int, got {horizon!r}")
         obs, act = _check_pair(obs, act, self.obs_dim, self.act_dim)
-        bounds = _forecast.check_bounds(bounds, self.obs_dim)
+        bounds = self.bounds if bounds is None else _forecast.check_bounds(bounds, self.obs_dim)
         dt = self.spec._dtype
         if bounds is not None:
-            bounds = bounds._replace(low=bounds.low.astype(dt), high=bounds.high.astype(dt))
+            bounds = _cast(bounds, dt)
         f = _forecast_fnn if isinstance(self.spec, FNN) else _forecast_recurrent
         pred = f(self.spec, self.params, self.norm, jnp.asarray(obs, dt), jnp.asarray(act, dt),
                  int(horizon), bounds)
@@ -559,6 +575,10 @@ class NeuralFit:
 
 
 # ---- validation ----------------------------------------------------------------------------
+def _cast(box: Box, dt) -> Box:
+    return box._replace(low=box.low.astype(dt), high=box.high.astype(dt))
+
+
 def _check_array(x, name: str, ndim: int = 3) -> np.ndarray:
     try:
         arr = np.asarray(x, dtype=np.float64)

@@ -17,9 +17,15 @@ import numpy as np
 from . import sysid
 
 ORDER = tuple(sysid.LABELS[m] for m in sysid.MODELS)
-COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C8", "C0", "C2", "C1", "C4", "C5"), strict=True))
+COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C8", "C0", "C2", "C1", "C4", "C5"), strict=False))
+# a wrapped baseline: its family's colour, dash-dotted
+COLORS |= {sysid.LABELS[w]: COLORS[sysid.LABELS[m]]
+           for m, w in zip(sysid.BASELINES, sysid.WRAPPED, strict=True)}
+STYLES = {sysid.LABELS[w]: "s-." for w in sysid.WRAPPED}
 # the paper's row each extension is compared against
 PAPER = {sysid.LABELS[m]: "rAR-HMM" for m in ("ensemble", "quadratic", "quadratic-ensemble")}
+PAPER |= {sysid.LABELS[w]: sysid.LABELS[m] for m, w in zip(sysid.BASELINES, sysid.WRAPPED,
+                                                         strict=True)}
 FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
 
 
@@ -35,7 +41,8 @@ def plot_task(result: dict, ax, test: str = "test") -> None:
     for model, e in sorted(sysid.best(result, test).items(), key=lambda kv: ORDER.index(kv[0])):
         hs = [int(h) for h in e[test]]
         mean = np.maximum([e[test][str(h)]["mean"] for h in hs], FLOOR)
-        ax.plot(hs, mean, "o-", color=COLORS[model], label=_label(e, task), ms=4)
+        ax.plot(hs, mean, STYLES.get(model, "o-"), color=COLORS[model], label=_label(e, task),
+                ms=4)
     if ref:
         hs = sorted(int(h) for h in ref)
         ax.plot(hs, np.maximum([ref[str(h)] for h in hs], FLOOR), "--", color=COLORS["rAR-HMM"],

@@ -28,11 +28,16 @@ from ..config import require_x64
 from ..model import ARHMM, RARHMM
 from .records import check_names, compile_seconds, load, machine, versions, write_json
 
-MODELS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm", "fnn", "rnn", "lstm",
-          "gp")
+BASELINES = ("fnn", "rnn", "lstm", "gp")
+# the baselines fitted with the system's box, a wrapped angle's targets its increments taken the
+# short way round (beyond the paper, whose baselines learn the wrap's jump of 2 pi): only on the
+# tasks whose limits have a periodic column
+WRAPPED = tuple(f"{m}-wrapped" for m in BASELINES)
+MODELS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm") + BASELINES + WRAPPED
 LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "quadratic": "quadratic rAR-HMM",
           "quadratic-ensemble": "quadratic rAR-HMM ensemble", "arhmm": "AR-HMM", "fnn": "FNN",
           "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
+LABELS |= {w: f"{LABELS[m]}, wrapped increments" for m, w in zip(BASELINES, WRAPPED, strict=True)}
 HMMS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm")
 LONG = (1, 5, 10, 15, 20, 25)
 
@@ -129,7 +134,7 @@ class Protocol:
     def sizes(self, model: str, task: str) -> tuple[int, ...]:
         if model in HMMS and task == "ball":
             return tuple(self.ball_k)
-        return tuple(self.grids.get(model, ()))
+        return tuple(self.grids.get(model.removesuffix("-wrapped"), ()))
 
 
 FULL = Protocol()
@@ -250,10 +255,21 @@ class EnsembleEM:
         return [Ensemble(fits) for fits in zip(*runs, strict=True)]
 
 
+def applies(model: str, task: str) -> bool:
+    """Whether the study fits ``model`` on ``task``: the GP not on the ball (as the paper), the
+    wrapped baselines only where an observed angle wraps."""
+    t = TASKS[task]
+    if model.removesuffix("-wrapped") == "gp" and not t.gp:
+        return False
+    return model not in WRAPPED or t.limits_tag() == "wrapped"
+
+
 def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
            protocol: Protocol):
-    """The spec of one (model, size): an object with ``fit_many(datasets, seed)``."""
+    """The spec of one (model, size): an object with ``fit_many(datasets, seed)`` (the wrapped
+    baselines' spec is their family's; :func:`run_entry` fits it with the task's box)."""
     t = TASKS[task]
+    model = model.removesuffix("-wrapped")
     prior = replace(AutoRegressive().prior, shrinkage=t.shrinkage)
     dyn = AutoRegressive(prior=prior)
     if model in ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble"):
@@ -292,8 +308,9 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     spec = family(model, size, task, obs.shape[-1], act.shape[-1], protocol)
     datasets = [(obs[i], act[i]) for i in idx]
     t0 = time.perf_counter()
+    wrapped = {"bounds": t.bounds()} if model in WRAPPED else {}
     with compile_seconds() as c_fit:
-        fits = spec.fit_many(datasets, seed=protocol.fit_seed)
+        fits = spec.fit_many(datasets, seed=protocol.fit_seed, **wrapped)
     fit_s = time.perf_counter() - t0
     evals = {k: (tobs[:, :n], tact[:, :n]) for k, n in evaluations(task, protocol).items()}
     scores, eval_s = {k: [] for k in evals}, []
@@ -362,7 +379,7 @@ def run(tasks, models, protocol: Protocol = FULL, out="results/sysid", progress:
     tasks, models = check_names("tasks", tasks, TASKS), check_names("models", models, MODELS)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    units = [(t, m, s) for t in tasks for m in models if m != "gp" or TASKS[t].gp
+    units = [(t, m, s) for t in tasks for m in models if applies(m, t)
              for s in protocol.sizes(m, t)]
     results = {}
     for t in tasks:
