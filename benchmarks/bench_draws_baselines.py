@@ -39,10 +39,11 @@ def run(name, model, size):
     D, U = data[0][0].shape[-1], data[0][1].shape[-1]
     task = f"{env}-{observation}"
     spec = sysid.family(model, size, task, D, U, sysid.FULL)
-    t0 = time.perf_counter()
-    fits = spec.fit_many([(o, a) for o, a, _, _ in data], seed=0)
-    fit_s = time.perf_counter() - t0
     bounds = sysid.TASKS[task].bounds()
+    wrapped = {"bounds": bounds} if model in sysid.WRAPPED else {}  # fitted with the box
+    t0 = time.perf_counter()
+    fits = spec.fit_many([(o, a) for o, a, _, _ in data], seed=0, **wrapped)
+    fit_s = time.perf_counter() - t0
     hs = (1, 10, H)  # (draws, 3): h = 1, 10 and the last horizon
     return np.array([[f.nmse(x[2], x[3], horizons=hs, bounds=bounds)[h] for h in hs]
                      for f, x in zip(fits, data, strict=True)]), fit_s
@@ -53,7 +54,8 @@ def main():
     ap.add_argument("--settings", nargs="+", default=["pend-trig-9", "cart-trig-9",
                                                       "pend-joint-5"])
     ap.add_argument("--models", nargs="+", default=["fnn:128", "fnn:512", "gp:0"],
-                    help="MODEL:SIZE of the study's families, e.g. fnn:128 gp:0")
+                    help="MODEL:SIZE of the study's families, e.g. fnn:128 gp:0 "
+                    "gp-wrapped:0")
     args = parse(ap)
     print("| setting (draws' data) | model | h=1 median | h=10 median | h=25 median | mean | "
           "worst (w/m) | fit s |\n|---|---|---|---|---|---|---|---|")

@@ -71,9 +71,9 @@ def write_all(directory, test: str = "test") -> list[Path]:
                if (directory / f"{t}.json").exists()}
     written = []
     for task, result in results.items():
-        fig, ax = plt.subplots(figsize=(5, 3.6))
+        fig, ax = plt.subplots(figsize=(7.5, 3.6))
         plot_task(result, ax, test)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))  # off the curves
         fig.tight_layout()
         written.append(directory / f"{task}.png")
         fig.savefig(written[-1], dpi=120)
