@@ -2,6 +2,8 @@
 the short way round (no jump of 2 pi at the wrap), and forecasts wrap it. One tiny rotor system
 (D = 2, U = 1), one shape per family."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -123,3 +125,10 @@ def test_the_study_fits_wrapped_baselines_only_where_an_angle_wraps():
     assert sysid.FULL.sizes("lstm-wrapped", "pendulum-joint") == sysid.FULL.sizes("lstm", "ball")
     assert sysid.family("gp-wrapped", 0, "pendulum-joint", 2, 1, sysid.FULL) == sysid.family(
         "gp", 0, "pendulum-joint", 2, 1, sysid.FULL)
+    # the HMMs: the paper's spec with the task's wrapped angle among the angles
+    for task, D, angles in (("pendulum-joint", 2, (0,)), ("cartpole-joint", 4, (1,))):
+        for m in ("rarhmm", "arhmm"):
+            wrapped = sysid.family(f"{m}-wrapped", 5, task, D, 1, sysid.FULL)
+            paper = sysid.family(m, 5, task, D, 1, sysid.FULL)
+            assert wrapped.spec.angles == angles and paper.spec.angles == ()
+            assert dataclasses.replace(wrapped.spec, angles=()) == paper.spec

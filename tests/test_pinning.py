@@ -376,3 +376,124 @@ def test_expected_log_trans_equals_direct_sum(kind):
     got1 = float(elt(
         p, TransitionStats(jnp.asarray(xi[0].sum(0)), stats.into[0], stats.out_of[0]), inputs[0]))
     np.testing.assert_allclose(got1, float(np.sum(xi[0] * log_T[0])), rtol=1e-10)
+
+
+# ---- 4. angles: the dynamics of a wrapped angle are its increments ----------------------------
+def _wrap(a):
+    return np.mod(a + np.pi, 2 * np.pi) - np.pi
+
+
+def _rotor_obs(rng, T):
+    """Column 0 an angle spinning at ~1 rad per step, wrapped into [-pi, pi) (it crosses pi
+    every few steps), column 1 a plain coordinate."""
+    th = np.cumsum(1.0 + 0.1 * rng.standard_normal(T)) + rng.uniform(-np.pi, np.pi)
+    return np.stack([_wrap(th), rng.normal(0, 1, T)], 1), rng.uniform(-1, 1, (T, U))
+
+
+def _np_log_marginal_angles(p, x, u):
+    """log p(x | theta) by the forward algorithm (L = 1) with column 0 an angle: at t >= 1 the
+    regime's Gaussian is evaluated at ``x_{t-1} + wrap(x_t - x_{t-1})`` in that column."""
+    total, log_a = 0.0, None
+    for t in range(len(x)):
+        if t == 0:
+            ll = np.array([_np_gauss(x[0], p["init_weights"][k, :, 0], p["init_cov"][k])
+                           for k in range(K)])
+            a = np.log(p["init_probs"]) + ll
+        else:
+            y = x[t].copy()
+            y[0] = x[t - 1, 0] + _wrap(x[t, 0] - x[t - 1, 0])
+            X = _np_features([x[t - 1]], u[t - 1])
+            ll = np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
+                           for k in range(K)])
+            a = np.logaddexp.reduce(log_a[:, None] + _np_log_trans(p, x[t - 1], u[t - 1]),
+                                    axis=0) + ll
+        norm = np.logaddexp.reduce(a)
+        total, log_a = total + norm, a - norm
+    return total
+
+
+def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
+    """``angles=(0,)``: the targets are the increments taken the short way round (brute-force
+    forward algorithm), forecasts are the numpy rollout with the angle wrapped at every step,
+    and the model without angles scores the same data differently (the wraps are real)."""
+    p, _ = switching_data[1]
+    rng = np.random.default_rng(3)
+    seqs = [_rotor_obs(rng, T) for T in (30, 24)]
+    obs, act = [s[0] for s in seqs], [s[1] for s in seqs]
+    spec = hp.RARHMM(K, D, U, transitions=Linear(), angles=[0])
+    assert spec.angles == (0,)
+    params = {k: jnp.asarray(v) for k, v in p.items()}
+    fit = hp.FitResult(spec=spec, params=params, history=np.zeros(1))
+    ll = fit.log_likelihood(obs, act)
+    for n, (x, u) in enumerate(seqs):
+        np.testing.assert_allclose(ll[n], _np_log_marginal_angles(p, x, u), rtol=1e-10)
+    plain = hp.FitResult(spec=hp.RARHMM(K, D, U, transitions=Linear()), params=params,
+                         history=np.zeros(1))
+    assert np.all(np.abs(plain.log_likelihood(obs, act) - ll) > 100)
+    y = np.asarray(spec.targets(jnp.asarray(obs[0])[None]))[0]
+    np.testing.assert_allclose(_wrap(y[:, 0]), obs[0][:, 0], atol=1e-12)
+    assert np.abs(y[1:, 0] - obs[0][:-1, 0]).max() <= np.pi < np.abs(np.diff(obs[0][:, 0])).max()
+    np.testing.assert_array_equal(y[:, 1], obs[0][:, 1])
+
+    H = 5
+    pred = fit.forecast(obs, act, horizon=H, clip=None)
+    x, u = seqs[0]
+    # the reference filter: the same forward algorithm, normalised per step
+    log_filt = np.zeros((len(x), K))
+    for t in range(len(x)):
+        log_filt[t] = _np_filter_step(p, x, u, t, log_filt[t - 1] if t else None)
+    for t in range(len(x) - H):
+        ref, _ = _np_rollout(p, 1, x, u, log_filt, t, H, "mode",
+                             lambda v: np.array([_wrap(v[0]), v[1]]))
+        np.testing.assert_allclose(pred[0, t], ref, rtol=1e-9, atol=1e-10)
+    assert np.all(np.abs(pred[..., 0][~np.isnan(pred[..., 0])]) <= np.pi)
+    draws = fit.sample(seed=0, num_steps=40, num_sequences=3, act=np.zeros((3, 40, U)))
+    assert np.all((draws[1][..., 0] >= -np.pi) & (draws[1][..., 0] < np.pi))
+
+
+def _np_filter_step(p, x, u, t, prev):
+    """One step of the normalised forward filter of :func:`_np_log_marginal_angles`."""
+    if t == 0:
+        a = np.log(p["init_probs"]) + np.array(
+            [_np_gauss(x[0], p["init_weights"][k, :, 0], p["init_cov"][k]) for k in range(K)])
+    else:
+        y = x[t].copy()
+        y[0] = x[t - 1, 0] + _wrap(x[t, 0] - x[t - 1, 0])
+        X = _np_features([x[t - 1]], u[t - 1])
+        a = np.logaddexp.reduce(prev[:, None] + _np_log_trans(p, x[t - 1], u[t - 1]), axis=0)
+        a = a + np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
+                          for k in range(K)])
+    return a - np.logaddexp.reduce(a)
+
+
+def test_angles_em_recovers_the_dynamics_of_a_wrapping_rotor(tmp_path):
+    """theta_t = wrap(theta_{t-1} + 0.5 omega_{t-1}) + noise: EM with ``angles=(0,)`` recovers
+    the linear dynamics of the increments; the paper's model (no angles) must spend its one
+    regime on the wraps and gets them wrong. The spec's angles survive save / load."""
+    rng = np.random.default_rng(11)
+    N, T = 6, 120
+    A = np.array([[1.0, 0.5], [0.0, 0.95]])
+    Bc = np.array([[0.0, 0.0], [0.2, 0.1]])  # B (u) and c per row
+    obs, act = np.zeros((N, T, 2)), rng.uniform(-1, 1, (N, T, 1))
+    obs[:, 0] = np.stack([rng.uniform(-np.pi, np.pi, N), rng.uniform(1.5, 2.5, N)], 1)
+    for t in range(1, T):
+        y = obs[:, t - 1] @ A.T + act[:, t - 1] * Bc[:, 0] + Bc[:, 1]
+        y += 0.01 * rng.standard_normal((N, 2))
+        obs[:, t] = np.stack([_wrap(y[:, 0]), y[:, 1]], 1)
+    assert np.sum(np.abs(np.diff(obs[..., 0], axis=1)) > np.pi) > 50  # many wraps
+    fits = [hp.ARHMM(1, 2, 1, angles=a).fit(obs, act, num_iters=20, progress=False)
+            for a in ((0,), ())]
+    W = [f.dynamics_matrices() for f in fits]
+    np.testing.assert_allclose(W[0]["A"][0, 0], A, atol=0.02)
+    np.testing.assert_allclose(W[0]["B"][0, :, 0], Bc[:, 0], atol=0.02)
+    np.testing.assert_allclose(W[0]["c"][0], Bc[:, 1], atol=0.05)
+    assert np.abs(W[1]["A"][0, 0] - A).max() > 0.1
+    fits[0].save(tmp_path / "rotor.npz")
+    back = hp.FitResult.load(tmp_path / "rotor.npz")
+    assert back.spec == fits[0].spec and back.spec.angles == (0,)
+
+
+@pytest.mark.parametrize("bad", [(2,), (0, 0), (-1,), (0.5,), "0", (True,)])
+def test_angles_validation(bad):
+    with pytest.raises(ValueError, match="angles"):
+        hp.RARHMM(2, 2, 1, angles=bad)

@@ -92,7 +92,7 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
         else:
             b = b @ jnp.exp(log_T)
             x = b @ means
-        x = input_stats.bound(x, clip, bounds)
+        x = input_stats.bound(spec.wrap(x), clip, bounds)
         return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
 
     z0 = jnp.argmax(log_belief)

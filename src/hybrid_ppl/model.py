@@ -59,8 +59,9 @@ class Design(NamedTuple):
     """Everything the likelihood needs that does not depend on parameters (computed once).
 
     ``obs (N,T,D)``, ``act (N,T,U)``, ``lengths (N,)``, ``init_mask``/``dyn_mask``/``ctrl_mask``
-    ``(N,T)``, ``dyn_X (N,T,F)``, ``trans_in (N,T-1,D+U)`` (the *standardised* ``[x_t, u_t]``
-    that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, ``input_stats`` the
+    ``(N,T)``, ``dyn_X (N,T,F)``, ``dyn_y (N,T,D)`` the dynamics' targets (``obs``, the angle
+    columns unwrapped: :meth:`RARHMM.targets`), ``trans_in (N,T-1,D+U)`` (the *standardised*
+    ``[x_t, u_t]`` that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, ``input_stats`` the
     :class:`~hybrid_ppl.data.Standardization` used for ``trans_in`` (rollouts standardise their
     own inputs with it) and ``pooled`` (ONE linear fit of the dynamics pooled over the data,
     :class:`~hybrid_ppl.components.regression.PooledFit`: the statistics a relative dynamics
@@ -74,6 +75,7 @@ class Design(NamedTuple):
     init_mask: jax.Array
     dyn_mask: jax.Array
     dyn_X: jax.Array
+    dyn_y: jax.Array
     trans_in: jax.Array
     ctrl_mask: jax.Array
     ctrl_X: jax.Array
@@ -109,6 +111,12 @@ class RARHMM:
         dynamics: :class:`~hybrid_ppl.components.AutoRegressive`.
         initial: :class:`~hybrid_ppl.components.InitialState`.
         controls: ``None`` (open loop) or :class:`~hybrid_ppl.components.LinearFeedback`.
+        angles: the observed columns that are angles wrapped into ``[-pi, pi)`` (as
+            :mod:`hybrid_ppl.envs` observes a joint angle). The dynamics then model their
+            increments taken the short way round (:meth:`targets`): a regime predicts
+            ``x_{t-1} + dx`` and every forecast and sample is wrapped (:meth:`wrap`), so no
+            regime has to learn the jump of 2 pi where the angle wraps. Default ``()``: none,
+            the paper's model.
 
     Any component that follows the contract of its role
     (:mod:`hybrid_ppl.components.base`) plugs in; nothing here knows the library's classes.
@@ -121,12 +129,19 @@ class RARHMM:
     dynamics: DynamicsComponent = field(default_factory=AutoRegressive)
     initial: InitialStateComponent = field(default_factory=InitialState)
     controls: ControlsComponent | None = None
+    angles: tuple[int, ...] = ()
 
     def __post_init__(self):
         for name, low in (("num_states", 1), ("obs_dim", 1), ("act_dim", 0)):
             v = getattr(self, name)
             if not is_int(v, low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        a = self.angles
+        if (not isinstance(a, (tuple, list)) or not all(is_int(i, 0) and i < self.obs_dim
+                                                         for i in a) or len(set(a)) != len(a)):
+            raise ValueError(f"angles: expected distinct column indices in [0, {self.obs_dim}),"
+                             f" got {a!r}")
+        object.__setattr__(self, "angles", tuple(sorted(int(i) for i in a)))
         check_roles(self)
         if self.controls is not None and self.act_dim == 0:
             raise ValueError("controls: a closed-loop model needs act_dim >= 1")
@@ -140,6 +155,25 @@ class RARHMM:
         """Validate user data against this spec (see :func:`hybrid_ppl.data.as_batch`)."""
         return as_batch(obs, act, obs_dim=self.obs_dim, act_dim=self.act_dim,
                         min_length=self.min_length, lengths=lengths)
+
+    def wrap(self, x):
+        """``x (..., D)`` with the :attr:`angles` columns wrapped into ``[-pi, pi)`` (``x``
+        itself when there are none)."""
+        if not self.angles:
+            return x
+        a = jnp.asarray(self.angles)
+        return x.at[..., a].set(jnp.mod(x[..., a] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+
+    def targets(self, obs):
+        """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs`` itself, the
+        :attr:`angles` columns at ``t >= 1`` unwrapped onto ``x_{t-1}``, ``x_{t-1} + dx`` with
+        the increment ``dx`` in ``[-pi, pi)`` (``obs`` itself when there are none)."""
+        if not self.angles:
+            return obs
+        a = jnp.asarray(self.angles)
+        prev, now = obs[:, :-1, a], obs[:, 1:, a]
+        dx = jnp.mod(now - prev + jnp.pi, 2 * jnp.pi) - jnp.pi
+        return obs.at[:, 1:, a].set(prev + dx)
 
     def design(self, batch: Batch, input_stats: Standardization | None = None) -> Design:
         """Features of validated data; ``input_stats`` defaults to this batch's own statistics."""
@@ -156,12 +190,13 @@ class RARHMM:
         else:
             ctrl_X, ctrl_mask = jnp.zeros(obs.shape[:2] + (0,)), jnp.zeros_like(valid)
         dyn_X, dyn_mask = self.dynamics.design(obs, act), valid & (t >= L)
+        dyn_y = self.targets(obs)
         return Design(
             obs=obs, act=act, lengths=lengths,
-            init_mask=valid & (t < L), dyn_mask=dyn_mask, dyn_X=dyn_X,
+            init_mask=valid & (t < L), dyn_mask=dyn_mask, dyn_X=dyn_X, dyn_y=dyn_y,
             trans_in=stats(jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)),
             ctrl_mask=ctrl_mask, ctrl_X=ctrl_X, input_stats=stats,
-            pooled=pooled_fit(dyn_X, obs, dyn_mask),
+            pooled=pooled_fit(dyn_X, dyn_y, dyn_mask),
         )
 
     # ---- the model -------------------------------------------------------------------------
@@ -182,7 +217,8 @@ class RARHMM:
     def potentials(self, params: dict, d: Design):
         """``log_pi0 (K,)``, ``log_trans (K,K)`` or ``(N,T-1,K,K)``, ``log_lik (N,T,K)``."""
         L = self.dynamics.lags
-        ll = jnp.where(d.dyn_mask[..., None], self.dynamics.log_lik(params, d.dyn_X, d.obs), 0.0)
+        ll = jnp.where(d.dyn_mask[..., None], self.dynamics.log_lik(params, d.dyn_X, d.dyn_y),
+                       0.0)
         ll_init = self.initial.log_lik(params, d.obs[:, :L])  # only the first L steps
         ll = ll.at[:, :L].add(jnp.where(d.init_mask[:, :L, None], ll_init, 0.0))
         if self.controls is not None:
@@ -314,7 +350,9 @@ class RARHMM:
             with numpyro.plate("sequences", N):
                 log_p = jnp.broadcast_to(s.log_trans, (N, K, K))[seqs, z_prev]
                 z = numpyro.sample("z", dist.Categorical(logits=log_p))
-                x = numpyro.sample("x", self.emission(params, s.mean[seqs, z], s.cov[z], t))
+                # with angles the site is the draw before the wrap (x_{t-1} + dx)
+                x = self.wrap(numpyro.sample("x", self.emission(params, s.mean[seqs, z],
+                                                                s.cov[z], t)))
                 u = u_given
                 if closed:
                     mean, cov = self.action(params, x, window)
@@ -392,7 +430,7 @@ class RARHMM:
         L = self.dynamics.lags
         w_init = (smoothed * d.init_mask[..., None])[:, :L]
         new.update(self.initial.m_step(smoothed[:, 0], w_init, d.obs[:, :L], params))
-        new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.obs,
+        new.update(self.dynamics.m_step(smoothed * d.dyn_mask[..., None], d.dyn_X, d.dyn_y,
                                         d.pooled, params))
         if self.controls is not None:
             new.update(self.controls.m_step(smoothed * d.ctrl_mask[..., None], d.ctrl_X, d.act,

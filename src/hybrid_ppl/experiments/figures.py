@@ -18,14 +18,13 @@ from . import sysid
 
 ORDER = tuple(sysid.LABELS[m] for m in sysid.MODELS)
 COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C8", "C0", "C2", "C1", "C4", "C5"), strict=False))
-# a wrapped baseline: its family's colour, dash-dotted
-COLORS |= {sysid.LABELS[w]: COLORS[sysid.LABELS[m]]
-           for m, w in zip(sysid.BASELINES, sysid.WRAPPED, strict=True)}
-STYLES = {sysid.LABELS[w]: "s-." for w in sysid.WRAPPED}
+# a family modelling wrapped increments: its family's colour, dash-dotted
+_BASE = {sysid.LABELS[w]: sysid.LABELS[w.removesuffix("-wrapped")] for w in sysid.WRAPPED}
+COLORS |= {w: COLORS[m] for w, m in _BASE.items()}
+STYLES = {w: "s-." for w in _BASE}
 # the paper's row each extension is compared against
 PAPER = {sysid.LABELS[m]: "rAR-HMM" for m in ("ensemble", "quadratic", "quadratic-ensemble")}
-PAPER |= {sysid.LABELS[w]: sysid.LABELS[m] for m, w in zip(sysid.BASELINES, sysid.WRAPPED,
-                                                         strict=True)}
+PAPER |= _BASE
 FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
 
 

@@ -29,16 +29,18 @@ from ..model import ARHMM, RARHMM
 from .records import check_names, compile_seconds, load, machine, versions, write_json
 
 BASELINES = ("fnn", "rnn", "lstm", "gp")
-# the baselines fitted with the system's box, a wrapped angle's targets its increments taken the
-# short way round (beyond the paper, whose baselines learn the wrap's jump of 2 pi): only on the
-# tasks whose limits have a periodic column
-WRAPPED = tuple(f"{m}-wrapped" for m in BASELINES)
+# beyond the paper, whose models learn the jump of 2 pi where a joint angle wraps: the same
+# families modelling the angle's increments taken the short way round (the HMMs with
+# ``RARHMM(angles=...)``, the baselines fitted with the system's box), only on the tasks whose
+# limits have a periodic column
+WRAPPED = tuple(f"{m}-wrapped" for m in ("rarhmm", "arhmm") + BASELINES)
 MODELS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm") + BASELINES + WRAPPED
 LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "quadratic": "quadratic rAR-HMM",
           "quadratic-ensemble": "quadratic rAR-HMM ensemble", "arhmm": "AR-HMM", "fnn": "FNN",
           "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
-LABELS |= {w: f"{LABELS[m]}, wrapped increments" for m, w in zip(BASELINES, WRAPPED, strict=True)}
-HMMS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm")
+LABELS |= {w: f"{LABELS[w.removesuffix('-wrapped')]}, wrapped increments" for w in WRAPPED}
+HMMS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm", "rarhmm-wrapped",
+        "arhmm-wrapped")
 LONG = (1, 5, 10, 15, 20, 25)
 
 
@@ -266,10 +268,14 @@ def applies(model: str, task: str) -> bool:
 
 def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
            protocol: Protocol):
-    """The spec of one (model, size): an object with ``fit_many(datasets, seed)`` (the wrapped
-    baselines' spec is their family's; :func:`run_entry` fits it with the task's box)."""
+    """The spec of one (model, size): an object with ``fit_many(datasets, seed)`` (a wrapped
+    HMM's has the task's periodic columns as ``angles``; a wrapped baseline's is its family's,
+    and :func:`run_entry` fits it with the task's box)."""
     t = TASKS[task]
-    model = model.removesuffix("-wrapped")
+    angles = ()
+    if model in WRAPPED:
+        model = model.removesuffix("-wrapped")
+        angles = tuple(int(i) for i in np.flatnonzero(np.asarray(t.bounds().periodic)))
     prior = replace(AutoRegressive().prior, shrinkage=t.shrinkage)
     dyn = AutoRegressive(prior=prior)
     if model in ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble"):
@@ -277,11 +283,11 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
             dyn = PolynomialAutoRegressive(prior=prior, degree=2)
         link = Neural((t.hidden,), num_steps=protocol.link_steps,
                       weight_scale=protocol.link_scale)
-        em = EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn),
+        em = EM(RARHMM(size, obs_dim, act_dim, transitions=link, dynamics=dyn, angles=angles),
                 protocol.em_iters, protocol.restarts)
         return EnsembleEM(em, protocol.members) if model.endswith("ensemble") else em
     if model == "arhmm":
-        return EM(ARHMM(size, obs_dim, act_dim, dynamics=dyn), protocol.em_iters,
+        return EM(ARHMM(size, obs_dim, act_dim, dynamics=dyn, angles=angles), protocol.em_iters,
                   protocol.restarts)
     if model in ("fnn", "rnn", "lstm"):
         from ..baselines import neural
@@ -308,7 +314,8 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
     spec = family(model, size, task, obs.shape[-1], act.shape[-1], protocol)
     datasets = [(obs[i], act[i]) for i in idx]
     t0 = time.perf_counter()
-    wrapped = {"bounds": t.bounds()} if model in WRAPPED else {}
+    # a wrapped baseline is fitted with the task's box (a wrapped HMM's spec has the angles)
+    wrapped = {"bounds": t.bounds()} if model in WRAPPED and model not in HMMS else {}
     with compile_seconds() as c_fit:
         fits = spec.fit_many(datasets, seed=protocol.fit_seed, **wrapped)
     fit_s = time.perf_counter() - t0

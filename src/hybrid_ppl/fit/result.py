@@ -327,7 +327,7 @@ def _sample(spec: RARHMM, params, input_stats, keys, act):
             k_z, k_x, k_u = jax.random.split(k, 3)
             s = spec.step(params, hist, u_prev, input_stats, t)
             z = jax.random.categorical(k_z, s.log_trans[z_prev]).astype(jnp.int32)
-            x = spec.emission(params, s.mean[z], s.cov[z], t).sample(k_x)
+            x = spec.wrap(spec.emission(params, s.mean[z], s.cov[z], t).sample(k_x))
             u = u_given
             if spec.controls is not None:
                 mean, cov = spec.action(params, x, hist)
