@@ -15,7 +15,8 @@ regimes with the study's link and shrinkage, one start.
 
 ``--study TASK:K``: the study's 24 splits and test set (``sysid`` family ``--family``);
 ``--draws NAME``: the 20 independent draws of ``bench_draws.py``. In the joint spaces the box is
-the angle's wrap ``[-pi, pi]`` and the velocity clips.
+the angle's wrap ``[-pi, pi)`` and the velocity clips. ``--angles``: the HMMs model the wrapped
+angle's increments (``RARHMM(angles=...)``, the limits' periodic columns).
 """
 
 from __future__ import annotations
@@ -59,12 +60,15 @@ def main():
     ap.add_argument("--family", default="quadratic", choices=["quadratic", "rarhmm"],
                     help="regimes quadratic (default) or linear in [x, u]; the shrinkage is the "
                          "study's for the space (50 trig, 0 joint)")
+    ap.add_argument("--angles", action="store_true",
+                    help="the periodic columns of the limits as RARHMM(angles=...)")
     args = parse(ap)
     for item in args.study:
         task, K = item.split(":")
         t = sysid.TASKS[task]
         pool, test, idx = sysid.task_data(task, sysid.FULL)
-        spec = sysid.family(args.family, int(K), task, pool.obs.shape[-1], pool.act.shape[-1],
+        family = args.family + "-wrapped" * args.angles
+        spec = sysid.family(family, int(K), task, pool.obs.shape[-1], pool.act.shape[-1],
                             sysid.FULL)
         fits = spec.fit_many([(pool.obs[i], pool.act[i]) for i in idx], seed=sysid.FULL.fit_seed)
         report(f"study {task}, {args.family} K={K}, 24 splits", fits,
@@ -77,12 +81,15 @@ def main():
         prior = dataclasses.replace(hp.AutoRegressive().prior, shrinkage=shrinkage)
         link = hp.components.Neural(hidden, num_steps=sysid.FULL.link_steps,
                                     weight_scale=sysid.FULL.link_scale)
-        spec = hp.RARHMM(K, D, U, transitions=link,
+        periodic = hp.envs.limits(env, observation).periodic
+        angles = tuple(np.flatnonzero(periodic).tolist()) if args.angles and periodic is not None \
+            else ()
+        spec = hp.RARHMM(K, D, U, transitions=link, angles=angles,
                          dynamics=hp.PolynomialAutoRegressive(
                              lags=1, prior=prior, degree=2 if args.family == "quadratic" else 1))
         fits = hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], progress=False)
-        report(f"draws {name}, {args.family}, 20 draws", fits, [(x[2], x[3]) for x in data],
-               env, observation)
+        report(f"draws {name}, {args.family}, angles {angles}, 20 draws", fits,
+               [(x[2], x[3]) for x in data], env, observation)
 
 
 if __name__ == "__main__":
