@@ -24,7 +24,7 @@ COLORS |= {w: COLORS[m] for w, m in _BASE.items()}
 STYLES = {w: "s-." for w in _BASE}
 # the paper's row each extension is compared against
 PAPER = {sysid.LABELS[m]: "rAR-HMM" for m in ("ensemble", "quadratic", "quadratic-ensemble")}
-PAPER |= _BASE
+PAPER |= {w: PAPER.get(m, m) for w, m in _BASE.items()}
 FLOOR = 1e-17  # NMSE drawn at this value when it is 0 (log scale)
 
 
@@ -33,15 +33,16 @@ def paper() -> dict:
     return json.loads(resources.files(__package__).joinpath("paper_sysid.json").read_text())
 
 
-def plot_task(result: dict, ax, test: str = "test") -> None:
-    """NMSE vs horizon of every family (best size) of one task's result onto ``ax``."""
+def plot_task(result: dict, ax, test: str = "test", sized: bool = True) -> None:
+    """NMSE vs horizon of every family (best size) of one task's result onto ``ax``; the
+    labels name the size unless ``sized=False`` (a legend shared by several tasks)."""
     task = result["task"]
     ref = paper()["nmse"].get(task, {}).get("rAR-HMM")
     for model, e in sorted(sysid.best(result, test).items(), key=lambda kv: ORDER.index(kv[0])):
         hs = [int(h) for h in e[test]]
         mean = np.maximum([e[test][str(h)]["mean"] for h in hs], FLOOR)
-        ax.plot(hs, mean, STYLES.get(model, "o-"), color=COLORS[model], label=_label(e, task),
-                ms=4)
+        ax.plot(hs, mean, STYLES.get(model, "o-"), color=COLORS[model], ms=4,
+                label=_label(e, task) if sized else model)
     if ref:
         hs = sorted(int(h) for h in ref)
         ax.plot(hs, np.maximum([ref[str(h)] for h in hs], FLOOR), "--", color=COLORS["rAR-HMM"],
@@ -78,12 +79,14 @@ def write_all(directory, test: str = "test") -> list[Path]:
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
     if results:
-        fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4),
+        fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 4.2),
                                  squeeze=False)
+        legend = {}
         for ax, result in zip(axes[0], results.values(), strict=True):
-            plot_task(result, ax, test)
-            ax.legend(fontsize=5)  # the best sizes differ per task
-        fig.tight_layout()
+            plot_task(result, ax, test, sized=False)  # the sizes: the per-task figures, table
+            legend |= dict(zip(*reversed(ax.get_legend_handles_labels()), strict=True))
+        fig.legend(legend.values(), legend.keys(), loc="lower center", ncol=6, fontsize=7)
+        fig.tight_layout(rect=(0, 0.04 + 0.035 * (len(legend) // 6 + 1), 1, 1))
         written.append(directory / "sysid.png")
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
