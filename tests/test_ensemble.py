@@ -59,6 +59,24 @@ def test_periodic_columns_are_averaged_on_the_circle(two_fits):
     np.testing.assert_allclose(got, circ, atol=1e-12)
 
 
+def test_the_specs_angles_are_averaged_on_the_circle(two_fits):
+    """Members of a spec with ``angles``: their forecasts wrap into [-pi, pi), and the mean is
+    the circular one without any box."""
+    ens, obs, act, _ = two_fits
+    spec = dataclasses.replace(ens.members[0].spec, angles=(0,))
+    ang = hp.Ensemble([dataclasses.replace(m, spec=spec) for m in ens.members])
+    preds = np.stack([m.forecast(3 * obs, act, horizon=3) for m in ang.members])
+    ok = ~np.isnan(preds)
+    assert np.all((preds[ok] >= -np.pi) & (preds[ok] < np.pi))
+    circ = np.arctan2(np.sin(preds).mean(0), np.cos(preds).mean(0))
+    circ = np.where(circ >= np.pi, circ - 2 * np.pi, circ)
+    got = ang.forecast(3 * obs, act, horizon=3)
+    assert np.nanmax(np.abs(circ - preds.mean(0))) > 0.5  # the circular mean matters here
+    np.testing.assert_array_equal(np.isnan(got), ~ok[0])
+    np.testing.assert_allclose(np.mod(got - circ + np.pi, 2 * np.pi)[ok[0]] - np.pi, 0,
+                               atol=1e-9)
+
+
 def test_one_member_is_the_fit_and_the_likelihood_is_the_mixtures(two_fits):
     ens, obs, act, _ = two_fits
     a, b = ens.members

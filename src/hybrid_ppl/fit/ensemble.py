@@ -15,11 +15,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax.numpy as jnp
 import numpy as np
 from scipy.special import logsumexp
 
 from .. import forecast as _forecast
-from ..data import is_int
+from ..data import Box, is_int
 from ..model import RARHMM
 from .result import FitResult
 
@@ -62,11 +63,24 @@ class Ensemble:
     def forecast(self, obs, act=None, horizon: int = 1, mode: str = "mode", lengths=None,
                  clip: float | None = 1.0, bounds=None):
         """(N, T, H, D): the mean of the members' :meth:`FitResult.forecast`, circular in the
-        periodic columns of ``bounds`` (:meth:`hybrid_ppl.data.Box.mean`)."""
+        periodic columns of ``bounds`` and in the spec's ``angles`` (:meth:`Box.mean`)."""
         pred = np.stack([m.forecast(obs, act, horizon, mode, lengths, clip, bounds)
                          for m in self.members])
-        box = _forecast.check_bounds(bounds, self.members[0].spec.obs_dim)
+        box = self._circle(_forecast.check_bounds(bounds, self.members[0].spec.obs_dim))
         return pred.mean(0) if box is None else np.asarray(box.mean(pred, axis=0))
+
+    def _circle(self, box: Box | None) -> Box | None:
+        """``box`` with the spec's angles (``[-pi, pi)``) among its periodic columns: the box
+        whose periodic columns the mean forecast is circular in."""
+        spec = self.members[0].spec
+        if not spec.angles:
+            return box
+        ang = np.isin(np.arange(spec.obs_dim), spec.angles)
+        low, high = (np.zeros(spec.obs_dim), np.zeros(spec.obs_dim)) if box is None else \
+            (np.asarray(box.low), np.asarray(box.high))
+        periodic = ang if box is None or box.periodic is None else ang | np.asarray(box.periodic)
+        return Box(jnp.asarray(np.where(ang, -np.pi, low)), jnp.asarray(np.where(ang, np.pi, high)),
+                   jnp.asarray(periodic))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0, bounds=None):
