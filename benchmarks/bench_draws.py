@@ -222,6 +222,9 @@ def main():
     ap.add_argument("--noise-scale", type=float, default=None)
     ap.add_argument("--noise-dof", type=float, default=None)
     ap.add_argument("--weight-precision", type=float, default=None)
+    ap.add_argument("--ridge", default=None, choices=["absolute", "relative"],
+                    help="GaussianRegression(ridge=...): the ridge in the data's units or in "
+                         "each feature's mean square")
     ap.add_argument("--noise", default=None, choices=["full", "diag"])
     ap.add_argument("--rel-noise", type=float, default=None)
     ap.add_argument("--rel-dof", type=float, default=10.0)
@@ -293,6 +296,8 @@ def main():
             upd["noise"] = args.noise
         if args.weight_precision is not None:
             upd["weight_precision"] = args.weight_precision
+        if args.ridge is not None:
+            upd["ridge"] = args.ridge
         s2, s2_dims = pooled_linear_residual(data, trimmed=args.trimmed)
         if args.rel_noise is not None:
             upd["noise_scale"] = args.rel_noise * args.rel_dof * s2

@@ -17,7 +17,8 @@ import numpy as np
 from . import sysid
 
 ORDER = tuple(sysid.LABELS[m] for m in sysid.MODELS)
-COLORS = dict(zip(ORDER, ("C3", "C6", "C7", "C8", "C0", "C2", "C1", "C4", "C5"), strict=False))
+COLORS = dict(zip((sysid.LABELS[m] for m in sysid.MODELS if m not in sysid.WRAPPED),
+                  ("C3", "C6", "C7", "C8", "C0", "C2", "C1", "C4", "C5"), strict=True))
 # a family modelling wrapped increments: its family's colour, dash-dotted
 _BASE = {sysid.LABELS[w]: sysid.LABELS[w.removesuffix("-wrapped")] for w in sysid.WRAPPED}
 COLORS |= {w: COLORS[m] for w, m in _BASE.items()}

@@ -259,7 +259,7 @@ class EnsembleEM:
 
 def applies(model: str, task: str) -> bool:
     """Whether the study fits ``model`` on ``task``: the GP not on the ball (as the paper), the
-    wrapped baselines only where an observed angle wraps."""
+    wrapped families only where an observed angle wraps."""
     t = TASKS[task]
     if model.removesuffix("-wrapped") == "gp" and not t.gp:
         return False
