@@ -59,22 +59,29 @@ def test_periodic_columns_are_averaged_on_the_circle(two_fits):
     np.testing.assert_allclose(got, circ, atol=1e-12)
 
 
-def test_the_specs_angles_are_averaged_on_the_circle(two_fits):
-    """Members of a spec with ``angles``: their forecasts wrap into [-pi, pi), and the mean is
-    the circular one without any box."""
-    ens, obs, act, _ = two_fits
-    spec = dataclasses.replace(ens.members[0].spec, angles=(0,))
-    ang = hp.Ensemble([dataclasses.replace(m, spec=spec) for m in ens.members])
-    preds = np.stack([m.forecast(3 * obs, act, horizon=3) for m in ang.members])
+def test_the_specs_angles_are_averaged_on_the_circle():
+    """Members of a spec with ``angles`` forecast an angle near pi from either side (one steps
+    +0.15, the other -0.15 per step): each wraps into [-pi, pi), and their mean is the circular
+    one (the angle itself) without any box, not the linear one (near 0 across the wrap)."""
+    spec = hp.ARHMM(1, 1, 0, angles=(0,))
+
+    def member(c):
+        return hp.FitResult(spec=spec, history=np.zeros(1), params={
+            "init_probs": np.ones(1), "init_weights": np.zeros((1, 1, 1)),
+            "init_cov": np.ones((1, 1, 1)), "trans_probs": np.ones((1, 1)),
+            "dyn_weights": np.array([[[1.0, c]]]), "dyn_cov": np.full((1, 1, 1), 0.01)})
+
+    ang = hp.Ensemble([member(0.15), member(-0.15)])
+    x = np.mod(np.linspace(2.6, 3.7, 12) + np.pi, 2 * np.pi) - np.pi  # crosses pi
+    obs = x[None, :, None]
+    preds = np.stack([m.forecast(obs, horizon=2) for m in ang.members])
     ok = ~np.isnan(preds)
     assert np.all((preds[ok] >= -np.pi) & (preds[ok] < np.pi))
-    circ = np.arctan2(np.sin(preds).mean(0), np.cos(preds).mean(0))
-    circ = np.where(circ >= np.pi, circ - 2 * np.pi, circ)
-    got = ang.forecast(3 * obs, act, horizon=3)
-    assert np.nanmax(np.abs(circ - preds.mean(0))) > 0.5  # the circular mean matters here
-    np.testing.assert_array_equal(np.isnan(got), ~ok[0])
-    np.testing.assert_allclose(np.mod(got - circ + np.pi, 2 * np.pi)[ok[0]] - np.pi, 0,
-                               atol=1e-9)
+    got = ang.forecast(obs, horizon=2)
+    assert np.nanmax(np.abs(got - preds.mean(0))) > 2  # the circular mean matters here
+    for h in (1, 2):  # the circular mean of x + 0.15 h and x - 0.15 h is x
+        np.testing.assert_allclose(np.mod(got[0, :-h, h - 1, 0] - x[:-h] + np.pi, 2 * np.pi)
+                                   - np.pi, 0, atol=1e-9)
 
 
 def test_one_member_is_the_fit_and_the_likelihood_is_the_mixtures(two_fits):

@@ -106,7 +106,8 @@ class HybridPolicy:
         log_T = spec.transitions.log_trans(params, stats(jnp.concatenate([hist[0], u_prev])))
         pred = jnp.where(first, spec.initial.log_pi0(params),
                          jax.nn.logsumexp(carry.log_belief[:, None] + log_T, axis=0))
-        ll_dyn = spec.dynamics.log_lik(params, spec.dynamics.features(hist[:L], u_prev), x)
+        ll_dyn = spec.dynamics.log_lik(params, spec.dynamics.features(hist[:L], u_prev),
+                                       spec.unwrap_onto(x, hist[0]))
         ll = jnp.where(carry.t < L, spec.initial.log_lik(params, x), ll_dyn)
         b = pred + ll
         b = b - jax.nn.logsumexp(b)

@@ -92,7 +92,8 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
         else:
             b = b @ jnp.exp(log_T)
             x = b @ means
-        x = input_stats.bound(spec.wrap(x), clip, bounds)
+        x = spec.wrap(input_stats.bound(x, clip))  # near the data, then the angles wrapped
+        x = x if bounds is None else bounds.apply(x)
         return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
 
     z0 = jnp.argmax(log_belief)

@@ -35,6 +35,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import numpyro
 import numpyro.distributions as dist
 from numpyro.contrib.control_flow import scan
@@ -143,6 +144,10 @@ class RARHMM:
                              f" got {a!r}")
         object.__setattr__(self, "angles", tuple(sorted(int(i) for i in a)))
         check_roles(self)
+        if self.angles and self.dynamics.lags != 1:
+            raise ValueError(f"angles: supported with lags=1 only (an older lag of an angle "
+                             f"would still jump by 2 pi in the features), got "
+                             f"lags={self.dynamics.lags}")
         if self.controls is not None and self.act_dim == 0:
             raise ValueError("controls: a closed-loop model needs act_dim >= 1")
 
@@ -152,9 +157,17 @@ class RARHMM:
         return max(self.dynamics.lags, self.controls.lags if self.controls else 0) + 1
 
     def batch(self, obs, act=None, lengths=None) -> Batch:
-        """Validate user data against this spec (see :func:`hybrid_ppl.data.as_batch`)."""
-        return as_batch(obs, act, obs_dim=self.obs_dim, act_dim=self.act_dim,
-                        min_length=self.min_length, lengths=lengths)
+        """Validate user data against this spec (see :func:`hybrid_ppl.data.as_batch`; the
+        :attr:`angles` columns must lie in ``[-pi, pi]``)."""
+        b = as_batch(obs, act, obs_dim=self.obs_dim, act_dim=self.act_dim,
+                     min_length=self.min_length, lengths=lengths)
+        if self.angles:
+            x = np.asarray(b.obs)[np.asarray(b.valid)][:, list(self.angles)]
+            if np.any(np.abs(x) > np.pi + 1e-9):
+                raise ValueError(f"obs: the columns {list(self.angles)} declared as angles "
+                                 f"(angles=) must be wrapped into [-pi, pi), got values in "
+                                 f"[{x.min():.3g}, {x.max():.3g}]")
+        return b
 
     def wrap(self, x):
         """``x (..., D)`` with the :attr:`angles` columns wrapped into ``[-pi, pi)`` (``x``
@@ -164,16 +177,22 @@ class RARHMM:
         a = jnp.asarray(self.angles)
         return x.at[..., a].set(jnp.mod(x[..., a] + jnp.pi, 2 * jnp.pi) - jnp.pi)
 
+    def unwrap_onto(self, x, prev):
+        """``x (..., D)`` with the :attr:`angles` columns unwrapped onto ``prev (..., D)``,
+        ``prev + dx`` with the increment ``dx`` in ``[-pi, pi)`` (``x`` itself when there are
+        none): what the dynamics of step t regress, with ``prev = x_{t-1}``."""
+        if not self.angles:
+            return x
+        a = jnp.asarray(self.angles)
+        dx = jnp.mod(x[..., a] - prev[..., a] + jnp.pi, 2 * jnp.pi) - jnp.pi
+        return x.at[..., a].set(prev[..., a] + dx)
+
     def targets(self, obs):
-        """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs`` itself, the
-        :attr:`angles` columns at ``t >= 1`` unwrapped onto ``x_{t-1}``, ``x_{t-1} + dx`` with
-        the increment ``dx`` in ``[-pi, pi)`` (``obs`` itself when there are none)."""
+        """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs``, the
+        :attr:`angles` columns at ``t >= 1`` unwrapped onto ``x_{t-1}`` (:meth:`unwrap_onto`)."""
         if not self.angles:
             return obs
-        a = jnp.asarray(self.angles)
-        prev, now = obs[:, :-1, a], obs[:, 1:, a]
-        dx = jnp.mod(now - prev + jnp.pi, 2 * jnp.pi) - jnp.pi
-        return obs.at[:, 1:, a].set(prev + dx)
+        return obs.at[:, 1:].set(self.unwrap_onto(obs[:, 1:], obs[:, :-1]))
 
     def design(self, batch: Batch, input_stats: Standardization | None = None) -> Design:
         """Features of validated data; ``input_stats`` defaults to this batch's own statistics."""
@@ -350,9 +369,10 @@ class RARHMM:
             with numpyro.plate("sequences", N):
                 log_p = jnp.broadcast_to(s.log_trans, (N, K, K))[seqs, z_prev]
                 z = numpyro.sample("z", dist.Categorical(logits=log_p))
-                # with angles the site is the draw before the wrap (x_{t-1} + dx)
-                x = self.wrap(numpyro.sample("x", self.emission(params, s.mean[seqs, z],
-                                                                s.cov[z], t)))
+                law = self.emission(params, s.mean[seqs, z], s.cov[z], t)
+                if self.angles:  # the angles of a draw wrapped, its density the increment's
+                    law = _Wrapped(law, self, window[:, 0], t >= L)
+                x = numpyro.sample("x", law)
                 u = u_given
                 if closed:
                     mean, cov = self.action(params, x, window)
@@ -559,6 +579,31 @@ class _Select(dist.Distribution):
     def log_prob(self, value):
         a, b = self.first.log_prob(value), self.second.log_prob(value)
         return jnp.where(self._cond(jnp.ndim(b) - jnp.ndim(self.cond)), a, b)
+
+
+class _Wrapped(dist.Distribution):
+    """``base`` with the :attr:`RARHMM.angles` columns of a draw wrapped into ``[-pi, pi)``;
+    its density at ``v`` is the base's at ``v`` unwrapped onto ``prev`` (the previous state),
+    where ``onto`` (the steps of the dynamics; the initial ones are drawn as they are)."""
+
+    arg_constraints = {}
+    pytree_data_fields = ("base", "prev", "onto")
+    pytree_aux_fields = ("spec",)
+
+    def __init__(self, base, spec, prev, onto):
+        self.base, self.spec, self.prev, self.onto = base, spec, prev, onto
+        super().__init__(base.batch_shape, base.event_shape)
+
+    @property
+    def support(self):
+        return self.base.support
+
+    def sample(self, key, sample_shape=()):
+        return self.spec.wrap(self.base.sample(key, sample_shape))
+
+    def log_prob(self, value):
+        return self.base.log_prob(jnp.where(self.onto, self.spec.unwrap_onto(value, self.prev),
+                                            value))
 
 
 class _GivenBefore(MaskedDistribution):

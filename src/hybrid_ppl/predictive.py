@@ -167,7 +167,7 @@ def _sample_design(spec: RARHMM, draws: dict, d: Design, key, horizon: int, num_
                 jnp.concatenate([h[0], u])))[z]
             z = jnp.argmax(row + g)
             x = spec.dynamics.mean(params, spec.dynamics.features(h, u))[z] + chol[z] @ e
-            x = d.input_stats.bound(spec.wrap(x), clip)
+            x = spec.wrap(d.input_stats.bound(x, clip))
             return jnp.concatenate([x[None], h[:-1]]), z, x
 
         def step(carry, inp):

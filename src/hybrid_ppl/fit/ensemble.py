@@ -70,17 +70,18 @@ class Ensemble:
         return pred.mean(0) if box is None else np.asarray(box.mean(pred, axis=0))
 
     def _circle(self, box: Box | None) -> Box | None:
-        """``box`` with the spec's angles (``[-pi, pi)``) among its periodic columns: the box
-        whose periodic columns the mean forecast is circular in."""
+        """``box`` with the spec's angles (``[-pi, pi)``, unless the box has a period of its
+        own there) among its periodic columns: the box whose periodic columns the mean
+        forecast is circular in."""
         spec = self.members[0].spec
         if not spec.angles:
             return box
-        ang = np.isin(np.arange(spec.obs_dim), spec.angles)
-        low, high = (np.zeros(spec.obs_dim), np.zeros(spec.obs_dim)) if box is None else \
-            (np.asarray(box.low), np.asarray(box.high))
-        periodic = ang if box is None or box.periodic is None else ang | np.asarray(box.periodic)
-        return Box(jnp.asarray(np.where(ang, -np.pi, low)), jnp.asarray(np.where(ang, np.pi, high)),
-                   jnp.asarray(periodic))
+        D = spec.obs_dim
+        low, high = (np.zeros(D), np.zeros(D)) if box is None else (box.low, box.high)
+        own = np.zeros(D, bool) if box is None or box.periodic is None else box.periodic
+        new = np.isin(np.arange(D), spec.angles) & ~np.asarray(own)
+        return Box(jnp.where(new, -jnp.pi, low), jnp.where(new, jnp.pi, high),
+                   jnp.asarray(new | np.asarray(own)))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0, bounds=None):
