@@ -212,7 +212,8 @@ def test_cli_defaults(monkeypatch, tmp_path):
     for argv in (["--quick"], [], ["--quick", "--models", "quadratic"]):
         assert cli.main(["sysid", "--out", str(tmp_path), "--no-cache", *argv]) == 0
     assert runs == [list(sysid.QUICK_MODELS), list(sysid.MODELS), ["quadratic"]]
-    assert "quadratic" not in sysid.QUICK_MODELS and {"rarhmm", "arhmm", "gp"} < set(
+    assert "quadratic" not in sysid.QUICK_MODELS and "gp-wrapped" not in sysid.QUICK_MODELS
+    assert {"rarhmm", "arhmm", "gp"} < set(
         sysid.QUICK_MODELS)
 
 

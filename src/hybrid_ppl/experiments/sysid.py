@@ -144,9 +144,10 @@ QUICK = Protocol(num_splits=3, em_iters=50, members=2, grids={
     "rarhmm": (5,), "ensemble": (5,), "quadratic": (5,), "quadratic-ensemble": (5,),
     "arhmm": (5,), "fnn": (32,), "rnn": (32,), "lstm": (32,), "gp": (0,)})
 #: The families a quick run fits unless told otherwise: the paper's and the linear ensemble
-#: (which reuses the rAR-HMM's compiled programs). The quadratic families compile programs of
-#: their own, 30 s per task on 2 cores, a third of a quick run; ``models=`` adds them.
-QUICK_MODELS = tuple(m for m in MODELS if not m.startswith("quadratic"))
+#: (which reuses the rAR-HMM's compiled programs). The quadratic and the wrapped families
+#: compile programs of their own (30 s per task on 2 cores for the quadratic ones, a third of a
+#: quick run); ``models=`` adds them.
+QUICK_MODELS = tuple(m for m in MODELS if not m.startswith("quadratic") and m not in WRAPPED)
 
 
 # ---- data ----------------------------------------------------------------------------------
