@@ -43,11 +43,13 @@ def rules(fits, score):
             "mean forecast of M": score(hp.Ensemble(fits))}
 
 
-def run_draws(name, members, shrink, degree=1, link=None, clip=1.0, limits=False):
+def run_draws(name, members, shrink, degree=1, link=None, clip=1.0, limits=False,
+              angles=False):
     """``degree``: of the regimes' polynomial (2: ``hp.PolynomialAutoRegressive``); ``link``:
     ``(num_steps, weight_scale)`` of the neural link (None: the library's defaults); ``clip``:
     the forecasts' bound (``nmse(..., clip=)``); ``limits``: also the system's state limits
-    (``nmse(..., bounds=hp.envs.limits(env, observation))``)."""
+    (``nmse(..., bounds=hp.envs.limits(env, observation))``); ``angles``: the limits' periodic
+    columns as ``RARHMM(angles=...)`` (the wrapped angle's increments)."""
     env, observation, K, hidden, T, horizons = SETTINGS[name]
     box = {"clip": clip, "bounds": hp.envs.limits(env, observation) if limits else None}
     H = horizons[-1]
@@ -56,7 +58,10 @@ def run_draws(name, members, shrink, degree=1, link=None, clip=1.0, limits=False
     prior = replace(hp.AutoRegressive().prior, shrinkage=shrink)
     dyn = dynamics(prior, degree)
     kw = {} if link is None else {"num_steps": link[0], "weight_scale": link[1]}
-    spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **kw), dynamics=dyn)
+    periodic = hp.envs.limits(env, observation).periodic
+    ang = tuple(np.flatnonzero(periodic).tolist()) if angles and periodic is not None else ()
+    spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **kw), dynamics=dyn,
+                     angles=ang)
     fits = [hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], seed=m, progress=False)
             for m in range(members)]
     rows = [rules([f[i] for f in fits],
@@ -92,6 +97,8 @@ def main():
                     "fraction of its width; 0: the range itself)")
     ap.add_argument("--limits", action="store_true",
                     help="--settings: forecasts also inside the system's state limits")
+    ap.add_argument("--angles", action="store_true",
+                    help="--settings: the HMMs model the wrapped angle's increments")
     ap.add_argument("--degree", type=int, default=1,
                     help="--settings: regimes polynomial of this degree in [x, u]")
     ap.add_argument("--study-link", action="store_true",
@@ -105,9 +112,11 @@ def main():
     for name in args.settings:
         t0 = time.perf_counter()
         link = (sysid.FULL.link_steps, sysid.FULL.link_scale) if args.study_link else None
-        res, H = run_draws(name, M, args.shrink, args.degree, link, args.clip, args.limits)
+        res, H = run_draws(name, M, args.shrink, args.degree, link, args.clip, args.limits,
+                           args.angles)
         print(f"\n### {name}, degree {args.degree}, shrinkage {args.shrink:g}, "
-              f"link {link or 'default'}, clip {args.clip:g}, limits {args.limits}, h = {H}, "
+              f"link {link or 'default'}, clip {args.clip:g}, limits {args.limits}, "
+              f"angles {args.angles}, h = {H}, "
               f"20 draws "
               f"({time.perf_counter() - t0:.0f} s)\n| rule | median | mean | worst (w/m) |\n"
               "|---|---|---|---|")

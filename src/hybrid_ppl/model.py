@@ -138,6 +138,8 @@ class RARHMM:
             if not is_int(v, low):
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         a = self.angles
+        if isinstance(a, np.ndarray) and a.ndim == 1:  # e.g. np.flatnonzero(box.periodic)
+            a = tuple(a.tolist())
         if (not isinstance(a, (tuple, list)) or not all(is_int(i, 0) and i < self.obs_dim
                                                          for i in a) or len(set(a)) != len(a)):
             raise ValueError(f"angles: expected distinct column indices in [0, {self.obs_dim}),"
@@ -175,7 +177,7 @@ class RARHMM:
         if not self.angles:
             return x
         a = jnp.asarray(self.angles)
-        return x.at[..., a].set(jnp.mod(x[..., a] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+        return x.at[..., a].set(_principal(x[..., a]))
 
     def unwrap_onto(self, x, prev):
         """``x (..., D)`` with the :attr:`angles` columns unwrapped onto ``prev (..., D)``,
@@ -184,8 +186,7 @@ class RARHMM:
         if not self.angles:
             return x
         a = jnp.asarray(self.angles)
-        dx = jnp.mod(x[..., a] - prev[..., a] + jnp.pi, 2 * jnp.pi) - jnp.pi
-        return x.at[..., a].set(prev[..., a] + dx)
+        return x.at[..., a].set(prev[..., a] + _principal(x[..., a] - prev[..., a]))
 
     def targets(self, obs):
         """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs``, the
@@ -579,6 +580,11 @@ class _Select(dist.Distribution):
     def log_prob(self, value):
         a, b = self.first.log_prob(value), self.second.log_prob(value)
         return jnp.where(self._cond(jnp.ndim(b) - jnp.ndim(self.cond)), a, b)
+
+
+def _principal(angle):
+    """``angle`` wrapped into ``[-pi, pi)``."""
+    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
 class _Wrapped(dist.Distribution):
