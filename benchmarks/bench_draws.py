@@ -25,7 +25,8 @@ Configuration (default: the library's defaults on the PYTHONPATH):
         weight prior std, step size and mini-batch (0: full); --link linear: a linear link; --link
         skip: the neural link plus a linear term (the prototype SkipNeural);
     --clip: the forecasts' bound (``fit.nmse(..., clip=)``); --limits: also the system's state
-        limits (``fit.nmse(..., bounds=hp.envs.limits(env, observation))``).
+        limits (``fit.nmse(..., bounds=hp.envs.limits(env, observation))``); --angles: the
+        limits' periodic columns as ``RARHMM(angles=...)``; --ridge: the ridge's units.
 """
 
 from __future__ import annotations
@@ -263,6 +264,9 @@ def main():
     ap.add_argument("--limits", action="store_true",
                     help="forecast states also stay inside the system's state limits "
                     "(bounds=hp.envs.limits(env, observation))")
+    ap.add_argument("--angles", action="store_true",
+                    help="the system's periodic columns as RARHMM(angles=...): the wrapped "
+                         "angle's increments")
     ap.add_argument("--label", default=None)
     args = parse(ap)
     if args.init_min_frac is not None or args.init_floor or args.init_feats != "xud":
@@ -313,7 +317,11 @@ def main():
         kinds = {"neural": hp.components.Neural, "skip": SkipNeural,
                  "linear": lambda hidden, **kw: hp.components.Linear(**kw)}
         trans = kinds[args.link](hidden=hidden, **link)
-        spec = hp.RARHMM(K, D, U, transitions=trans, dynamics=dynamics(prior, args.degree))
+        periodic = hp.envs.limits(env, observation).periodic
+        angles = tuple(np.flatnonzero(periodic).tolist()) if args.angles and \
+            periodic is not None else ()
+        spec = hp.RARHMM(K, D, U, transitions=trans, dynamics=dynamics(prior, args.degree),
+                         angles=angles)
         t_data = time.perf_counter() - t0
         per_restart = []  # [r][i] -> dict
         t1 = time.perf_counter()
