@@ -373,7 +373,9 @@ class FittedGP:
                 "noise_var": np.exp(np.asarray(h.log_noise))}
 
     def predict(self, x, u) -> np.ndarray:
-        """One-step posterior mean of ``x_{t+1}``: ``x (B, D)``, ``u (B, U)`` -> ``(B, D)``."""
+        """One-step posterior mean of ``x_{t+1}``: ``x (B, D)``, ``u (B, U)`` -> ``(B, D)``
+        (fitted with a periodic box: a periodic column's is ``x_t`` plus the increment, not yet
+        wrapped; :meth:`forecast` wraps it)."""
         require_x64()
         x, u = _check_array(x, "x", 2), _check_array(u, "u", 2)
         if x.shape[1] != self.obs_dim or u.shape != (x.shape[0], self.act_dim):
