@@ -59,6 +59,9 @@ SETTINGS = {  # name: (env, observation, K, hidden, num_steps, horizons)
     "ball-2": ("ball", "joint", 2, (16,), 150, [1, 10, 25, 50, 75, 100]),
     "cart-joint-3": ("cartpole", "joint", 3, (24,), 250, HORIZONS),
     "cart-joint-9": ("cartpole", "joint", 9, (24,), 250, HORIZONS),
+    # one regime: a single global map (with --degree 2, quadratic in [x, u])
+    "pend-joint-1": ("pendulum", "joint", 1, (24,), 250, HORIZONS),
+    "cart-joint-1": ("cartpole", "joint", 1, (24,), 250, HORIZONS),
 }
 
 

@@ -33,14 +33,14 @@ BASELINES = ("fnn", "rnn", "lstm", "gp")
 # families modelling the angle's increments taken the short way round (the HMMs with
 # ``RARHMM(angles=...)``, the baselines fitted with the system's box), only on the tasks whose
 # limits have a periodic column
-WRAPPED = tuple(f"{m}-wrapped" for m in ("rarhmm", "ensemble", "arhmm") + BASELINES)
+WRAPPED = tuple(f"{m}-wrapped" for m in ("rarhmm", "ensemble", "quadratic", "arhmm") + BASELINES)
 MODELS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm") + BASELINES + WRAPPED
 LABELS = {"rarhmm": "rAR-HMM", "ensemble": "rAR-HMM ensemble", "quadratic": "quadratic rAR-HMM",
           "quadratic-ensemble": "quadratic rAR-HMM ensemble", "arhmm": "AR-HMM", "fnn": "FNN",
           "rnn": "RNN", "lstm": "LSTM", "gp": "GP"}
 LABELS |= {w: f"{LABELS[w.removesuffix('-wrapped')]}, wrapped increments" for w in WRAPPED}
 HMMS = ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble", "arhmm", "rarhmm-wrapped",
-        "ensemble-wrapped", "arhmm-wrapped")
+        "ensemble-wrapped", "quadratic-wrapped", "arhmm-wrapped")
 LONG = (1, 5, 10, 15, 20, 25)
 
 
