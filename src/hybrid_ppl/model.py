@@ -53,7 +53,7 @@ from .components.base import (
     check_roles,
 )
 from .components.regression import PooledFit, pooled_fit
-from .data import Batch, Standardization, as_batch, is_int, standardization
+from .data import Batch, Box, Standardization, as_batch, is_int, standardization
 
 
 class Design(NamedTuple):
@@ -171,13 +171,18 @@ class RARHMM:
                                  f"[{x.min():.3g}, {x.max():.3g}]")
         return b
 
+    @property
+    def angle_box(self) -> Box:
+        """The :attr:`angles` as a :class:`~hybrid_ppl.data.Box`: those columns periodic on
+        ``[-pi, pi)``, the others unbounded."""
+        ang = np.isin(np.arange(self.obs_dim), self.angles)
+        return Box(jnp.where(ang, -jnp.pi, -jnp.inf), jnp.where(ang, jnp.pi, jnp.inf),
+                   jnp.asarray(ang))
+
     def wrap(self, x):
         """``x (..., D)`` with the :attr:`angles` columns wrapped into ``[-pi, pi)`` (``x``
         itself when there are none)."""
-        if not self.angles:
-            return x
-        a = jnp.asarray(self.angles)
-        return x.at[..., a].set(_principal(x[..., a]))
+        return self.angle_box.apply(x) if self.angles else x
 
     def unwrap_onto(self, x, prev):
         """``x (..., D)`` with the :attr:`angles` columns unwrapped onto ``prev (..., D)``,
@@ -185,8 +190,8 @@ class RARHMM:
         none): what the dynamics of step t regress, with ``prev = x_{t-1}``."""
         if not self.angles:
             return x
-        a = jnp.asarray(self.angles)
-        return x.at[..., a].set(prev[..., a] + _principal(x[..., a] - prev[..., a]))
+        box = self.angle_box
+        return jnp.where(box.periodic, prev + box.increment(prev, x), x)
 
     def targets(self, obs):
         """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs``, the
@@ -580,11 +585,6 @@ class _Select(dist.Distribution):
     def log_prob(self, value):
         a, b = self.first.log_prob(value), self.second.log_prob(value)
         return jnp.where(self._cond(jnp.ndim(b) - jnp.ndim(self.cond)), a, b)
-
-
-def _principal(angle):
-    """``angle`` wrapped into ``[-pi, pi)``."""
-    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
 class _Wrapped(dist.Distribution):

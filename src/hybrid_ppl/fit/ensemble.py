@@ -76,12 +76,13 @@ class Ensemble:
         spec = self.members[0].spec
         if not spec.angles:
             return box
-        D = spec.obs_dim
-        low, high = (np.zeros(D), np.zeros(D)) if box is None else (box.low, box.high)
-        own = np.zeros(D, bool) if box is None or box.periodic is None else box.periodic
-        new = np.isin(np.arange(D), spec.angles) & ~np.asarray(own)
-        return Box(jnp.where(new, -jnp.pi, low), jnp.where(new, jnp.pi, high),
-                   jnp.asarray(new | np.asarray(own)))
+        ang = spec.angle_box
+        if box is None:
+            return ang
+        own = np.zeros(spec.obs_dim, bool) if box.periodic is None else np.asarray(box.periodic)
+        new = np.asarray(ang.periodic) & ~own
+        return Box(jnp.where(new, ang.low, box.low), jnp.where(new, ang.high, box.high),
+                   jnp.asarray(new | own))
 
     def nmse(self, obs, act=None, horizons=(1,), mode: str = "mode", lengths=None,
              clip: float | None = 1.0, bounds=None):
