@@ -32,7 +32,7 @@ import hybrid_ppl as hp
 from hybrid_ppl.experiments import sysid
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import SETTINGS, draws, parse  # noqa: E402
+from bench_draws import SETTINGS, angles_of, draws, parse  # noqa: E402
 
 hp.enable_x64()
 HORIZONS = [1, 5, 10, 15, 20, 25]
@@ -81,9 +81,7 @@ def main():
         prior = dataclasses.replace(hp.AutoRegressive().prior, shrinkage=shrinkage)
         link = hp.components.Neural(hidden, num_steps=sysid.FULL.link_steps,
                                     weight_scale=sysid.FULL.link_scale)
-        periodic = hp.envs.limits(env, observation).periodic
-        angles = tuple(np.flatnonzero(periodic).tolist()) if args.angles and periodic is not None \
-            else ()
+        angles = angles_of(env, observation) if args.angles else ()
         spec = hp.RARHMM(K, D, U, transitions=link, angles=angles,
                          dynamics=hp.PolynomialAutoRegressive(
                              lags=1, prior=prior, degree=2 if args.family == "quadratic" else 1))

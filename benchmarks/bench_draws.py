@@ -65,6 +65,12 @@ SETTINGS = {  # name: (env, observation, K, hidden, num_steps, horizons)
 }
 
 
+def angles_of(env, observation) -> tuple[int, ...]:
+    """The periodic columns of the system's limits (its wrapped angles), as ``RARHMM(angles=)``."""
+    periodic = hp.envs.limits(env, observation).periodic
+    return () if periodic is None else tuple(np.flatnonzero(periodic).tolist())
+
+
 def dynamics(prior, degree: int = 1):
     """The benchmarks' regime dynamics: linear (``degree`` 1) or polynomial in
     ``[x_{t-1}, u_{t-1}]``, one lag, under ``prior``."""
@@ -320,9 +326,7 @@ def main():
         kinds = {"neural": hp.components.Neural, "skip": SkipNeural,
                  "linear": lambda hidden, **kw: hp.components.Linear(**kw)}
         trans = kinds[args.link](hidden=hidden, **link)
-        periodic = hp.envs.limits(env, observation).periodic
-        angles = tuple(np.flatnonzero(periodic).tolist()) if args.angles and \
-            periodic is not None else ()
+        angles = angles_of(env, observation) if args.angles else ()
         spec = hp.RARHMM(K, D, U, transitions=trans, dynamics=dynamics(prior, args.degree),
                          angles=angles)
         t_data = time.perf_counter() - t0

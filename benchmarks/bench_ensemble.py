@@ -31,7 +31,7 @@ import hybrid_ppl as hp
 from hybrid_ppl.experiments import figures, sysid
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_draws import SETTINGS, draws, dynamics, parse  # noqa: E402
+from bench_draws import SETTINGS, angles_of, draws, dynamics, parse  # noqa: E402
 
 hp.enable_x64()
 
@@ -58,8 +58,7 @@ def run_draws(name, members, shrink, degree=1, link=None, clip=1.0, limits=False
     prior = replace(hp.AutoRegressive().prior, shrinkage=shrink)
     dyn = dynamics(prior, degree)
     kw = {} if link is None else {"num_steps": link[0], "weight_scale": link[1]}
-    periodic = hp.envs.limits(env, observation).periodic
-    ang = tuple(np.flatnonzero(periodic).tolist()) if angles and periodic is not None else ()
+    ang = angles_of(env, observation) if angles else ()
     spec = hp.RARHMM(K, D, U, transitions=hp.components.Neural(hidden, **kw), dynamics=dyn,
                      angles=ang)
     fits = [hp.fit_em_many(spec, [(o, a) for o, a, _, _ in data], seed=m, progress=False)

@@ -390,26 +390,26 @@ def _rotor_obs(rng, T):
     return np.stack([_wrap(th), rng.normal(0, 1, T)], 1), rng.uniform(-1, 1, (T, U))
 
 
-def _np_log_marginal_angles(p, x, u):
-    """log p(x | theta) by the forward algorithm (L = 1) with column 0 an angle: at t >= 1 the
-    regime's Gaussian is evaluated at ``x_{t-1} + wrap(x_t - x_{t-1})`` in that column."""
-    total, log_a = 0.0, None
+def _np_filter_angles(p, x, u):
+    """The forward algorithm (L = 1) with column 0 an angle: at t >= 1 the regime's Gaussian is
+    evaluated at ``x_{t-1} + wrap(x_t - x_{t-1})`` in that column. Returns the normalised
+    filter ``(T, K)`` and ``log p(x | theta)``."""
+    log_filt, total = np.zeros((len(x), K)), 0.0
     for t in range(len(x)):
         if t == 0:
-            ll = np.array([_np_gauss(x[0], p["init_weights"][k, :, 0], p["init_cov"][k])
-                           for k in range(K)])
-            a = np.log(p["init_probs"]) + ll
+            a = np.log(p["init_probs"]) + np.array(
+                [_np_gauss(x[0], p["init_weights"][k, :, 0], p["init_cov"][k]) for k in range(K)])
         else:
             y = x[t].copy()
             y[0] = x[t - 1, 0] + _wrap(x[t, 0] - x[t - 1, 0])
             X = _np_features([x[t - 1]], u[t - 1])
-            ll = np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
-                           for k in range(K)])
-            a = np.logaddexp.reduce(log_a[:, None] + _np_log_trans(p, x[t - 1], u[t - 1]),
-                                    axis=0) + ll
+            a = np.logaddexp.reduce(log_filt[t - 1][:, None] + _np_log_trans(p, x[t - 1], u[t - 1]),
+                                    axis=0)
+            a = a + np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
+                              for k in range(K)])
         norm = np.logaddexp.reduce(a)
-        total, log_a = total + norm, a - norm
-    return total
+        log_filt[t], total = a - norm, total + norm
+    return log_filt, total
 
 
 def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
@@ -426,7 +426,7 @@ def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
     fit = hp.FitResult(spec=spec, params=params, history=np.zeros(1))
     ll = fit.log_likelihood(obs, act)
     for n, (x, u) in enumerate(seqs):
-        np.testing.assert_allclose(ll[n], _np_log_marginal_angles(p, x, u), rtol=1e-10)
+        np.testing.assert_allclose(ll[n], _np_filter_angles(p, x, u)[1], rtol=1e-10)
     plain = hp.FitResult(spec=hp.RARHMM(K, D, U, transitions=Linear()), params=params,
                          history=np.zeros(1))
     assert np.all(np.abs(plain.log_likelihood(obs, act) - ll) > 100)
@@ -438,10 +438,7 @@ def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
     H = 5
     pred = fit.forecast(obs, act, horizon=H, clip=None)
     x, u = seqs[0]
-    # the reference filter: the same forward algorithm, normalised per step
-    log_filt = np.zeros((len(x), K))
-    for t in range(len(x)):
-        log_filt[t] = _np_filter_step(p, x, u, t, log_filt[t - 1] if t else None)
+    log_filt = _np_filter_angles(p, x, u)[0]
     for t in range(len(x) - H):
         ref, _ = _np_rollout(p, 1, x, u, log_filt, t, H, "mode",
                              lambda v: np.array([_wrap(v[0]), v[1]]))
@@ -449,21 +446,6 @@ def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
     assert np.all(np.abs(pred[..., 0][~np.isnan(pred[..., 0])]) <= np.pi)
     draws = fit.sample(seed=0, num_steps=40, num_sequences=3, act=np.zeros((3, 40, U)))
     assert np.all((draws[1][..., 0] >= -np.pi) & (draws[1][..., 0] < np.pi))
-
-
-def _np_filter_step(p, x, u, t, prev):
-    """One step of the normalised forward filter of :func:`_np_log_marginal_angles`."""
-    if t == 0:
-        a = np.log(p["init_probs"]) + np.array(
-            [_np_gauss(x[0], p["init_weights"][k, :, 0], p["init_cov"][k]) for k in range(K)])
-    else:
-        y = x[t].copy()
-        y[0] = x[t - 1, 0] + _wrap(x[t, 0] - x[t - 1, 0])
-        X = _np_features([x[t - 1]], u[t - 1])
-        a = np.logaddexp.reduce(prev[:, None] + _np_log_trans(p, x[t - 1], u[t - 1]), axis=0)
-        a = a + np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
-                          for k in range(K)])
-    return a - np.logaddexp.reduce(a)
 
 
 def test_angles_em_recovers_the_dynamics_of_a_wrapping_rotor(tmp_path):
