@@ -1,7 +1,9 @@
 """``RARHMM(angles=...)`` on every path that touches an angle: the controller's belief, clipping
-after the wrap, the generative model's site, an ensemble in a box of its own period, the lags
-it supports, data outside [-pi, pi). Each test failed before its fix (found in review). Tiny
-shapes: a few EM iterations on 2-D rotors whose column 0 wraps into [-pi, pi)."""
+after the wrap, the generative model's site, an ensemble in a box of its own period, data
+outside [-pi, pi), and with several lags the window of every path (the design, the samplers,
+the controller) made continuous, while a spec without angles sees the plain lags. Sections
+1-4 and 6 each failed before its fix (found in review). Tiny shapes: a few EM iterations on
+2-D rotors whose column 0 wraps into [-pi, pi), or known parameters."""
 
 import jax
 import jax.numpy as jnp
@@ -114,13 +116,144 @@ def test_ensemble_mean_stays_in_a_periodic_box_of_its_own_range(x64):
     np.testing.assert_allclose(pe[..., 0][ok], ref[ok], atol=1e-9)
 
 
-# ---- 5. lags >= 2: refused (an older lag of an angle would still jump by 2 pi) ---------------
-def test_angles_need_one_lag(x64):
-    """With ``lags=2`` the target would be unwrapped onto x_{t-1} but the feature x_{t-2}
-    would still be the wrapped angle, so the regression would see the jump again: refused,
-    naming ``angles``."""
-    with pytest.raises(ValueError, match="angles: supported with lags=1"):
-        hp.ARHMM(1, 2, 0, dynamics=hp.AutoRegressive(lags=2), angles=(0,))
+# ---- 5. lags >= 2: the window of lags is made continuous (once refused) ---------------------
+def np_window(hist):
+    """``hist (..., W, D)`` newest first, column 0 of each older row unwrapped onto the newer."""
+    out = np.array(hist, float)
+    for i in range(1, out.shape[-2]):
+        out[..., i, 0] = out[..., i - 1, 0] + wrap(out[..., i, 0] - out[..., i - 1, 0])
+    return out
+
+
+def test_window_unwraps_each_older_lag_onto_its_newer_neighbour(x64):
+    """A path spinning by up to ~2.5 rad per step, wrapped: ``spec.window`` gives it back
+    continuous, shifted so that the newest row is as observed; the other column untouched."""
+    rng = np.random.default_rng(1)
+    th = np.cumsum(rng.uniform(-2.5, 2.5, (5, 4)), 1) + 10.0  # (5, W), newest first
+    hist = np.stack([wrap(th), 10 + rng.standard_normal((5, 4))], -1)
+    assert np.any(np.abs(np.diff(hist[..., 0], axis=1)) > np.pi)  # the raw lags jump
+    spec = hp.ARHMM(1, 2, 0, dynamics=hp.AutoRegressive(lags=4), angles=(0,))
+    got = np.asarray(spec.window(jnp.asarray(hist)))
+    np.testing.assert_allclose(got[..., 0], th - (th[:, :1] - hist[:, :1, 0]), atol=1e-12)
+    np.testing.assert_array_equal(got[..., 0, :], hist[..., 0, :])
+    np.testing.assert_array_equal(got[..., 1], hist[..., 1])
+    np.testing.assert_allclose(got, np_window(hist), atol=1e-12)
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_without_angles_the_features_are_the_plain_lags(x64, L):
+    """``angles=()``: the design's features are exactly (bit for bit) the stacked lags of the
+    paper's model, and the window is the history itself (so every path is unchanged)."""
+    rng = np.random.default_rng(L)
+    obs, act = rng.standard_normal((2, 9, 2)), rng.standard_normal((2, 9, 1))
+    spec = hp.RARHMM(2, 2, 1, dynamics=hp.AutoRegressive(lags=L),
+                     controls=hp.LinearFeedback(lags=L))
+    d = spec.design(spec.batch(obs, act))
+    X, G = np.zeros((2, 9, 2 * L + 2)), np.zeros((2, 9, 2 * L + 3))
+    for t in range(L, 9):
+        X[:, t] = np.concatenate([obs[:, t - i] for i in range(1, L + 1)]
+                                 + [act[:, t - 1], np.ones((2, 1))], -1)
+        G[:, t] = np.concatenate([obs[:, t - i] for i in range(L + 1)] + [np.ones((2, 1))], -1)
+    np.testing.assert_array_equal(d.dyn_X, X)
+    np.testing.assert_array_equal(d.ctrl_X, G)
+    h, u = jnp.asarray(rng.standard_normal((3, L, 2))), jnp.asarray(rng.standard_normal((3, 1)))
+    assert spec.window(h) is h
+    np.testing.assert_array_equal(spec.dyn_features(h, u), spec.dynamics.features(h, u))
+    np.testing.assert_array_equal(spec.ctrl_features(h[:, 0], h), spec.controls.features(
+        h[:, 0], h))
+
+
+W2 = np.array([1.8, -0.8, 0.3, 0.2])  # AR(2) of an angle: x_{t-1}, x_{t-2}, u_{t-1}, 1
+SD = 0.01
+
+
+@pytest.fixture(scope="module")
+def ar2_rotor(x64):
+    """A known AR(2) rotor seen by its angle only (about 1 rad per step), and its draws."""
+    spec = hp.ARHMM(1, 1, 1, dynamics=hp.AutoRegressive(lags=2), angles=(0,))
+    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0),
+                                                      spec.unit_pooled(SD**2)).items()}
+    p.update(dyn_weights=W2[None, None], dyn_cov=np.full((1, 1, 1), SD**2),
+             init_weights=np.zeros((1, 1, 1)), init_cov=np.ones((1, 1, 1)))
+    fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
+                       history=np.zeros(1))
+    act = np.random.default_rng(2).uniform(-1, 1, (3, 40, 1))
+    return fit, act
+
+
+def one_step_residuals(x, prev, act):
+    """``wrap(x_t - mean_t)`` of the true AR(2) with the numpy window: ``x (..., D)`` the new
+    states, ``prev (..., 2, D)`` their windows as observed, ``act (..., 1)`` u_{t-1}."""
+    w = np_window(prev)
+    mean = W2[0] * w[..., 0, 0] + W2[1] * w[..., 1, 0] + W2[2] * act[..., 0] + W2[3]
+    return wrap(x[..., 0] - mean)
+
+
+def test_samplers_with_two_lags_unwrap_the_window(ar2_rotor):
+    """``FitResult.sample``, ``Predictive(spec.model)`` and ``hp.forecast_draws`` (lags = 2) all
+    draw each step around the numpy AR(2) mean of the unwrapped window: every residual is
+    within 6 noise sd (an older lag left wrapped would put it off by 0.8 * 2 pi, wrapped)."""
+    fit, act = ar2_rotor
+    spec = fit.spec
+    _, x, _ = fit.sample(seed=0, num_steps=40, num_sequences=3, act=act)
+    x = np.asarray(x)
+    assert np.sum(np.abs(np.diff(x[..., 0], axis=1)) > np.pi) > 10  # it wraps
+    prev = np.stack([x[:, 1:-1], x[:, :-2]], 2)  # (N, T-2, 2, D): x_{t-1}, x_{t-2}
+    r = one_step_residuals(x[:, 2:], prev, act[:, 1:-1])
+    assert np.abs(r).max() < 6 * SD, np.abs(r).max()
+
+    post = {k: v[None] for k, v in fit.params.items()}
+    g = np.swapaxes(np.asarray(Predictive(spec.model, post)(
+        jax.random.key(1), num_sequences=3, num_steps=40, act=jnp.asarray(act),
+        pooled=spec.unit_pooled(SD**2))["x"])[0], 0, 1)  # the site is (T, N, D)
+    assert np.sum(np.abs(np.diff(g[..., 0], axis=1)) > np.pi) > 10
+    r = one_step_residuals(g[:, 2:], np.stack([g[:, 1:-1], g[:, :-2]], 2), act[:, 1:-1])
+    assert np.abs(r).max() < 6 * SD, np.abs(r).max()
+
+    dr = hp.forecast_draws(fit, x, act, horizon=2, num_samples_per_draw=20, seed=0)
+    h1, h2 = dr[:, :, 1:-2, 0], dr[:, :, 1:-2, 1]  # from starts t = 1 .. T-3: x_{t+1}, x_{t+2}
+    x_t, x_tm1 = np.broadcast_to(x[:, 1:-2], h1.shape), np.broadcast_to(x[:, :-3], h1.shape)
+    u = np.broadcast_to(act, (20,) + act.shape)
+    r1 = one_step_residuals(h1, np.stack([x_t, x_tm1], -2), u[:, :, 1:-2])
+    r2 = one_step_residuals(h2, np.stack([h1, x_t], -2), u[:, :, 2:-1])
+    assert max(np.abs(r1).max(), np.abs(r2).max()) < 6 * SD, (np.abs(r1).max(), np.abs(r2).max())
+
+
+def test_controller_with_two_lags_unwraps_its_windows(x64):
+    """Closed loop, ``lags=2`` dynamics and controls: the design's controller features are
+    ``[x_t, x_{t-1}, x_{t-2}, 1]`` with the lags unwrapped onto ``x_t`` in turn; the controller
+    replayed over the data takes exactly the numpy action of that window (missing history:
+    copies of x_0) and, with ``actions=True``, its belief is the model's filter."""
+    obs, act = rotor(2, 30, seed=3)
+    spec = hp.RARHMM(2, 2, 1, transitions=hp.transitions.Linear(),
+                     dynamics=hp.AutoRegressive(lags=2), controls=hp.LinearFeedback(lags=2),
+                     angles=(0,))
+    d = spec.design(spec.batch(obs, act))
+    rng = np.random.default_rng(0)
+    p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), d.pooled).items()}
+    p["ctrl_weights"] = rng.normal(size=p["ctrl_weights"].shape)
+    p["dyn_weights"] = p["dyn_weights"] + 0.2 * rng.normal(size=p["dyn_weights"].shape)
+    p["trans_weights"] = rng.normal(size=p["trans_weights"].shape)
+    p["dyn_cov"], p["ctrl_cov"] = np.tile(0.3 * np.eye(2), (2, 1, 1)), np.full((2, 1, 1), 30.0)
+    fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
+                       history=np.zeros(1), input_stats=d.input_stats)
+    T = obs.shape[1]
+    raw = np.stack([obs[:, np.maximum(np.arange(T) - m, 0)] for m in range(3)], 2)  # (N,T,3,D)
+
+    def features(w):  # [x_t, x_{t-1}, x_{t-2}, 1] of windows (N, T, 3, D)
+        return np.concatenate([w.reshape(2, T, 6), np.ones((2, T, 1))], -1)
+
+    G = features(np_window(raw))
+    np.testing.assert_allclose(d.ctrl_X[:, 2:], G[:, 2:], atol=1e-12)
+    ctrl = hp.HybridController(fit, actions=True)
+    u, z, belief = ctrl.trace(obs)
+    want = np.einsum("ntg,ntug->ntu", G, p["ctrl_weights"][z])
+    np.testing.assert_allclose(u, want, rtol=1e-10, atol=1e-12)
+    plain = np.einsum("ntg,ntug->ntu", features(raw), p["ctrl_weights"][z])
+    assert np.abs(want - plain).max() > 0.1  # the lags do jump on these data
+    log_f = np.asarray(fit.filter(obs, u).log_filtered)
+    np.testing.assert_allclose(belief, np.exp(log_f), rtol=1e-8, atol=1e-10)
+    assert np.mean((belief > 0.01) & (belief < 0.99)) > 0.2  # the dynamics decide it too
 
 
 # ---- 6. angle data outside [-pi, pi) is silently accepted ------------------------------------

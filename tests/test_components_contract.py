@@ -192,7 +192,7 @@ def test_marginal_likelihood_matches_enumeration():
     want = [_brute_force(fit, obs[n], act[n], dof) for n in range(2)]
     np.testing.assert_allclose(got, want, rtol=1e-10)
     # the density the generative step draws from is the one the filter evaluates
-    X = spec.dynamics.design(jnp.asarray(obs), jnp.asarray(act))[:, L:]
+    X = spec.design(spec.batch(obs, act)).dyn_X[:, L:]
     mean = spec.dynamics.mean(p, X)
     law = spec.dynamics.distribution(p, mean, jnp.asarray(p["dyn_cov"]))
     np.testing.assert_allclose(law.log_prob(jnp.asarray(obs)[:, L:, None]),
@@ -202,8 +202,7 @@ def test_marginal_likelihood_matches_enumeration():
 def _excess_kurtosis(spec, p, z, x):
     """Of the whitened residuals of the true dynamics along regime path z (steps t >= 1)."""
     z, x = np.asarray(z), np.asarray(x)
-    mean = np.asarray(spec.dynamics.mean(p, spec.dynamics.design(
-        jnp.asarray(x), jnp.zeros(x.shape[:2] + (0,)))))[:, 1:]  # (N, T-1, K, D)
+    mean = np.asarray(spec.dynamics.mean(p, spec.design(spec.batch(x)).dyn_X))[:, 1:]
     resid = x[:, 1:] - np.take_along_axis(mean, z[:, 1:, None, None], 2)[:, :, 0]
     chol = np.linalg.cholesky(np.asarray(p["dyn_cov"]))[z[:, 1:]]  # (N, T-1, D, D)
     r = np.linalg.solve(chol, resid[..., None])[..., 0].ravel()

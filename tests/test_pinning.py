@@ -112,9 +112,9 @@ def _np_filter(p, L, x, u):
     return out
 
 
-def _np_rollout(p, L, x, u, log_filt, t, H, mode, bound=lambda v: v):
+def _np_rollout(p, L, x, u, log_filt, t, H, mode, bound=lambda v: v, window=list):
     """Forecast x_{t+1..t+H} from start t; returns (H, D) and the regime path (mode only).
-    ``bound`` is applied to every forecast state."""
+    ``bound`` is applied to every forecast state, ``window`` to the lags of every feature."""
     hist = [x[t - l] for l in range(L)]  # x_t, ..., x_{t-L+1}
     z = int(np.argmax(log_filt[t]))
     b = np.exp(log_filt[t])
@@ -122,7 +122,7 @@ def _np_rollout(p, L, x, u, log_filt, t, H, mode, bound=lambda v: v):
     for h in range(H):
         ut = u[t + h]  # the recorded action applied at step t+h
         P = np.exp(_np_log_trans(p, hist[0], ut))
-        means = p["dyn_weights"] @ _np_features(hist, ut)  # (K, D)
+        means = p["dyn_weights"] @ _np_features(window(hist), ut)  # (K, D)
         if mode == "mode":
             z = int(np.argmax(P[z]))
             path.append(z)
@@ -390,21 +390,36 @@ def _rotor_obs(rng, T):
     return np.stack([_wrap(th), rng.normal(0, 1, T)], 1), rng.uniform(-1, 1, (T, U))
 
 
-def _np_filter_angles(p, x, u):
-    """The forward algorithm (L = 1) with column 0 an angle: at t >= 1 the regime's Gaussian is
-    evaluated at ``x_{t-1} + wrap(x_t - x_{t-1})`` in that column. Returns the normalised
-    filter ``(T, K)`` and ``log p(x | theta)``."""
+def _np_window(hist):
+    """States newest first, column 0 (an angle) of each older one unwrapped onto its newer
+    neighbour, in turn; the newest as it is."""
+    out = [np.array(hist[0], float)]
+    for h in hist[1:]:
+        h = np.array(h, float)
+        h[0] = out[-1][0] + _wrap(h[0] - out[-1][0])
+        out.append(h)
+    return out
+
+
+def _np_filter_angles(p, x, u, L=1, window=_np_window):
+    """The forward algorithm with column 0 an angle: at t >= L the regime's Gaussian is
+    evaluated at ``x_{t-1} + wrap(x_t - x_{t-1})`` in that column, its mean on the features
+    of ``window([x_{t-1}, ..., x_{t-L}])``. Returns the normalised filter ``(T, K)`` and
+    ``log p(x | theta)``."""
     log_filt, total = np.zeros((len(x), K)), 0.0
     for t in range(len(x)):
         if t == 0:
-            a = np.log(p["init_probs"]) + np.array(
-                [_np_gauss(x[0], p["init_weights"][k, :, 0], p["init_cov"][k]) for k in range(K)])
+            a = np.log(p["init_probs"])
+        else:
+            a = np.logaddexp.reduce(log_filt[t - 1][:, None] + _np_log_trans(p, x[t - 1], u[t - 1]),
+                                    axis=0)
+        if t < L:
+            a = a + np.array([_np_gauss(x[t], p["init_weights"][k, :, 0], p["init_cov"][k])
+                              for k in range(K)])
         else:
             y = x[t].copy()
             y[0] = x[t - 1, 0] + _wrap(x[t, 0] - x[t - 1, 0])
-            X = _np_features([x[t - 1]], u[t - 1])
-            a = np.logaddexp.reduce(log_filt[t - 1][:, None] + _np_log_trans(p, x[t - 1], u[t - 1]),
-                                    axis=0)
+            X = _np_features(window(list(x[t - 1::-1][:L])), u[t - 1])
             a = a + np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
                               for k in range(K)])
         norm = np.logaddexp.reduce(a)
@@ -446,6 +461,64 @@ def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
     assert np.all(np.abs(pred[..., 0][~np.isnan(pred[..., 0])]) <= np.pi)
     draws = fit.sample(seed=0, num_steps=40, num_sequences=3, act=np.zeros((3, 40, U)))
     assert np.all((draws[1][..., 0] >= -np.pi) & (draws[1][..., 0] < np.pi))
+
+
+def test_angles_two_lags_likelihood_and_forecasts_match_numpy(switching_data):
+    """``angles=(0,)`` with ``lags=2``: the likelihood is the forward algorithm whose features
+    see x_{t-2} unwrapped onto x_{t-1} (rtol 1e-10), and the mode forecasts are the numpy
+    rollout that unwraps the window and wraps every step. Both differ clearly from their
+    numpy versions without the window's unwrap (the old lags do jump on these data)."""
+    p, _ = switching_data[2]
+    rng = np.random.default_rng(4)
+    seqs = [_rotor_obs(rng, T) for T in (30, 24)]
+    obs, act = [s[0] for s in seqs], [s[1] for s in seqs]
+    spec = hp.RARHMM(K, D, U, transitions=Linear(), dynamics=hp.AutoRegressive(lags=2),
+                     angles=(0,))
+    fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
+                       history=np.zeros(1))
+    ll = fit.log_likelihood(obs, act)
+    for n, (x, u) in enumerate(seqs):
+        np.testing.assert_allclose(ll[n], _np_filter_angles(p, x, u, 2)[1], rtol=1e-10)
+        assert abs(_np_filter_angles(p, x, u, 2, window=list)[1] - ll[n]) > 20
+
+    H = 5
+    pred = fit.forecast(obs, act, horizon=H, clip=None)
+    x, u = seqs[0]
+    log_filt = _np_filter_angles(p, x, u, 2)[0]
+    wrap0 = lambda v: np.array([_wrap(v[0]), v[1]])  # noqa: E731
+    gap = 0.0
+    for t in range(1, len(x) - H):
+        ref, _ = _np_rollout(p, 2, x, u, log_filt, t, H, "mode", wrap0, _np_window)
+        np.testing.assert_allclose(pred[0, t], ref, rtol=1e-9, atol=1e-10)
+        plain, _ = _np_rollout(p, 2, x, u, log_filt, t, H, "mode", wrap0)
+        gap = max(gap, np.abs(_wrap(plain[:, 0] - ref[:, 0])).max())
+    assert gap > 0.1, gap
+    assert np.all(np.abs(pred[..., 0][~np.isnan(pred[..., 0])]) <= np.pi)
+
+
+def test_angles_em_recovers_the_ar2_dynamics_of_a_rotor_seen_by_its_angle_only():
+    """An angle observed without its velocity, ``theta_t = 1.8 theta_{t-1} - 0.8 theta_{t-2}
+    + 0.3 u_{t-1} + 0.2`` + noise (about 1 rad per step: it wraps every few steps): EM with
+    ``angles=(0,)`` and ``lags=2`` recovers the weights; the paper's model (no angles) sees
+    the jumps in both its target and its older lag and gets them clearly wrong."""
+    rng = np.random.default_rng(5)
+    N, T = 4, 100
+    w = np.array([1.8, -0.8, 0.3, 0.2])  # x_{t-1}, x_{t-2}, u_{t-1}, 1
+    act = rng.uniform(-1, 1, (N, T, 1))
+    th = np.zeros((N, T))
+    th[:, 0] = rng.uniform(-np.pi, np.pi, N)
+    th[:, 1] = th[:, 0] + 1.0
+    for t in range(2, T):
+        th[:, t] = (w[0] * th[:, t - 1] + w[1] * th[:, t - 2] + w[2] * act[:, t - 1, 0] + w[3]
+                    + 0.01 * rng.standard_normal(N))
+    obs = _wrap(th)[..., None]
+    assert np.sum(np.abs(np.diff(obs[..., 0], axis=1)) > np.pi) > 50  # many wraps
+    fits = [hp.ARHMM(1, 1, 1, dynamics=hp.AutoRegressive(lags=2), angles=a)
+            .fit(obs, act, num_iters=5, progress=False) for a in ((0,), ())]
+    err = [np.abs(np.asarray(f.params["dyn_weights"])[0, 0] - w) for f in fits]
+    print("weight errors", err)
+    assert err[0].max() < 0.01, err[0]
+    assert err[1].max() > 0.1, err[1]
 
 
 def test_angles_em_recovers_the_dynamics_of_a_wrapping_rotor(tmp_path):

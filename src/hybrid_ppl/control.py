@@ -14,7 +14,7 @@ At every control step t, with the new observation ``x_t``:
 3. action ``u_t = K_{z_t} [phi(x_t), x_{t-1}, ..., x_{t-M}, 1]`` (the regime's mean action), or
    the belief-weighted mean over regimes ``sum_k b_t[k] K_k [...]`` (``choice="average"``, what
    the authors' code deploys), clipped to ``±umax``. Steps t < M see the missing history as
-   copies of ``x_0``.
+   copies of ``x_0``; a spec's angles are unwrapped as in the model (:meth:`RARHMM.window`).
 
 Functional core (jittable, vmappable): :attr:`~HybridController.policy` with the carry
 :meth:`HybridController.init`, which plugs into :func:`hybrid_ppl.envs.rollout`
@@ -106,13 +106,13 @@ class HybridPolicy:
         log_T = spec.transitions.log_trans(params, stats(jnp.concatenate([hist[0], u_prev])))
         pred = jnp.where(first, spec.initial.log_pi0(params),
                          jax.nn.logsumexp(carry.log_belief[:, None] + log_T, axis=0))
-        ll_dyn = spec.dynamics.log_lik(params, spec.dynamics.features(hist[:L], u_prev),
+        ll_dyn = spec.dynamics.log_lik(params, spec.dyn_features(hist, u_prev),
                                        spec.unwrap_onto(x, hist[0]))
         ll = jnp.where(carry.t < L, spec.initial.log_lik(params, x), ll_dyn)
         b = pred + ll
         b = b - jax.nn.logsumexp(b)
         z = jnp.argmax(b) if self.choice != "sample" else jax.random.categorical(key, b)
-        G = spec.controls.features(x, hist[:M])
+        G = spec.ctrl_features(x, hist)
         means = spec.controls.mean(params, G)  # (K, U)
         u = jnp.exp(b) @ means if self.choice == "average" else means[z]
         u = jnp.clip(u, -umax, umax)

@@ -36,7 +36,7 @@ import numpy as np
 
 from . import inference
 from .data import Box, is_int, is_real
-from .model import RARHMM, Design
+from .model import RARHMM, Design, lagged
 
 
 def check_clip(clip) -> float | None:
@@ -80,8 +80,9 @@ def check_bounds(bounds, dim: int) -> Box | None:
 
 def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
              clip: float | None, bounds=None):
-    """One start. hist (L, D) newest first, log_belief (K,), future_act (H, U) -> (H, D); each
-    step is :meth:`RARHMM.step` (its noise covariance unused)."""
+    """One start. hist (L, D) newest first, as observed, log_belief (K,), future_act (H, U) ->
+    (H, D); each step is :meth:`RARHMM.step` (its noise covariance unused; it makes the window
+    continuous)."""
 
     def step(carry, u):
         hist, z, b = carry
@@ -114,7 +115,7 @@ def forecast_design(spec: RARHMM, params, d: Design, horizon: int, mode: str = "
     L, H = spec.dynamics.lags, horizon
     log_pi0, log_trans, log_lik = spec.potentials(params, d)
     log_filt = inference.filter_batch_kernel(log_pi0, log_trans, log_lik, d.lengths).log_filtered
-    hist = jnp.stack([jnp.roll(d.obs, l, axis=1) for l in range(L)], axis=2)  # (N,T,L,D)
+    hist = lagged(d.obs, L, 0)  # (N, T, L, D): x_t, ..., x_{t-L+1}
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
     fut = d.act[:, idx]  # (N, T, H, U)
     roll = jax.vmap(jax.vmap(lambda h, b, u: _rollout(spec, params, d.input_stats, h, b, u,

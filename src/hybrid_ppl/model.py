@@ -60,9 +60,11 @@ class Design(NamedTuple):
     """Everything the likelihood needs that does not depend on parameters (computed once).
 
     ``obs (N,T,D)``, ``act (N,T,U)``, ``lengths (N,)``, ``init_mask``/``dyn_mask``/``ctrl_mask``
-    ``(N,T)``, ``dyn_X (N,T,F)``, ``dyn_y (N,T,D)`` the dynamics' targets (``obs``, the angle
-    columns unwrapped: :meth:`RARHMM.targets`), ``trans_in (N,T-1,D+U)`` (the *standardised*
-    ``[x_t, u_t]`` that drive ``t -> t+1``), ``ctrl_X (N,T,G)``, ``input_stats`` the
+    ``(N,T)``, ``dyn_X (N,T,F)`` the dynamics' features of every step
+    (:meth:`RARHMM.dyn_features` of its lags; zero for t < L), ``dyn_y (N,T,D)`` their targets
+    (``obs``, the angle columns unwrapped: :meth:`RARHMM.targets`), ``trans_in (N,T-1,D+U)``
+    (the *standardised* ``[x_t, u_t]`` that drive ``t -> t+1``), ``ctrl_X (N,T,G)`` the
+    controls' features (:meth:`RARHMM.ctrl_features`; zero for t < M), ``input_stats`` the
     :class:`~hybrid_ppl.data.Standardization` used for ``trans_in`` (rollouts standardise their
     own inputs with it) and ``pooled`` (ONE linear fit of the dynamics pooled over the data,
     :class:`~hybrid_ppl.components.regression.PooledFit`: the statistics a relative dynamics
@@ -116,8 +118,11 @@ class RARHMM:
             :mod:`hybrid_ppl.envs` observes a joint angle). The dynamics then model their
             increments taken the short way round (:meth:`targets`): a regime predicts
             ``x_{t-1} + dx`` and every forecast and sample is wrapped (:meth:`wrap`), so no
-            regime has to learn the jump of 2 pi where the angle wraps. Default ``()``: none,
-            the paper's model.
+            regime has to learn the jump of 2 pi where the angle wraps. With several lags the
+            features see the lags made continuous (:meth:`window`: ``x_{t-1}`` as observed,
+            each older lag unwrapped onto its newer neighbour), so an AR(2) on an angle
+            observed without its velocity sees no jump either; so do a closed loop's
+            controller lags, unwrapped onto ``x_t``. Default ``()``: none, the paper's model.
 
     Any component that follows the contract of its role
     (:mod:`hybrid_ppl.components.base`) plugs in; nothing here knows the library's classes.
@@ -146,10 +151,6 @@ class RARHMM:
                              f" got {a!r}")
         object.__setattr__(self, "angles", tuple(sorted(int(i) for i in a)))
         check_roles(self)
-        if self.angles and self.dynamics.lags != 1:
-            raise ValueError(f"angles: supported with lags=1 only (an older lag of an angle "
-                             f"would still jump by 2 pi in the features), got "
-                             f"lags={self.dynamics.lags}")
         if self.controls is not None and self.act_dim == 0:
             raise ValueError("controls: a closed-loop model needs act_dim >= 1")
 
@@ -193,6 +194,36 @@ class RARHMM:
         box = self.angle_box
         return jnp.where(box.periodic, prev + box.increment(prev, x), x)
 
+    def window(self, hist):
+        """``hist (..., W, D)``, states newest first, with the :attr:`angles` columns made
+        continuous: the newest row as observed, each older one unwrapped onto its (unwrapped)
+        newer neighbour (:meth:`unwrap_onto`); ``hist`` itself when there are no angles. The
+        one place a lag window is made continuous: the dynamics' and the controls' features
+        of every step read it (:meth:`dyn_features`, :meth:`ctrl_features`)."""
+        if not self.angles or hist.shape[-2] < 2:
+            return hist
+        rows = [hist[..., 0, :]]
+        for i in range(1, hist.shape[-2]):
+            rows.append(self.unwrap_onto(hist[..., i, :], rows[-1]))
+        return jnp.stack(rows, -2)
+
+    def dyn_features(self, hist, u_prev):
+        """The dynamics' features of one step: ``hist (..., W, D)`` the history ``x_{t-1},
+        ..., x_{t-W}`` newest first (``W >= L``; the first L rows are read, made continuous
+        by :meth:`window`) and ``u_prev (..., U)`` -> ``(..., F)``."""
+        return self.dynamics.features(self.window(hist[..., : self.dynamics.lags, :]), u_prev)
+
+    def ctrl_features(self, x, hist):
+        """Closed loop: the controls' features of one step from the new state ``x (..., D)``
+        and ``hist (..., W, D)`` (``x_{t-1}, ..., x_{t-W}``, ``W >= M``) -> ``(..., G)``. The
+        window ``x_t, x_{t-1}, ..., x_{t-M}`` is made continuous by :meth:`window` (``x_t`` as
+        observed, so the controller acts on the wrapped angle, and its lags see no jump)."""
+        M = self.controls.lags
+        if not self.angles or M == 0:
+            return self.controls.features(x, hist[..., :M, :])
+        w = self.window(jnp.concatenate([x[..., None, :], hist[..., :M, :]], -2))
+        return self.controls.features(w[..., 0, :], w[..., 1:, :])
+
     def targets(self, obs):
         """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs``, the
         :attr:`angles` columns at ``t >= 1`` unwrapped onto ``x_{t-1}`` (:meth:`unwrap_onto`)."""
@@ -210,11 +241,15 @@ class RARHMM:
         stats = standardization(batch) if input_stats is None else input_stats
         stats = Standardization(*(jnp.asarray(x, obs.dtype) for x in stats))
         if self.controls is not None:
-            ctrl_X = self.controls.design(obs)
-            ctrl_mask = valid & (t >= self.controls.lags)
+            M = self.controls.lags
+            ctrl_X = jnp.where((t >= M)[..., None], self.ctrl_features(obs, lagged(obs, M, 1)),
+                               0.0)
+            ctrl_mask = valid & (t >= M)
         else:
             ctrl_X, ctrl_mask = jnp.zeros(obs.shape[:2] + (0,)), jnp.zeros_like(valid)
-        dyn_X, dyn_mask = self.dynamics.design(obs, act), valid & (t >= L)
+        dyn_X = jnp.where((t >= L)[..., None],
+                          self.dyn_features(lagged(obs, L, 1), jnp.roll(act, 1, axis=1)), 0.0)
+        dyn_mask = valid & (t >= L)
         dyn_y = self.targets(obs)
         return Design(
             obs=obs, act=act, lengths=lengths,
@@ -301,9 +336,10 @@ class RARHMM:
 
         Args:
             params: the parameter sites.
-            window: ``(..., W, D)`` the history ``x_{t-1}, ..., x_{t-W}``, newest first, with
-                ``W >= L`` (the dynamics read the first L rows, a closed loop's
-                :meth:`action` the first M; rows before the sequence start are ignored).
+            window: ``(..., W, D)`` the history ``x_{t-1}, ..., x_{t-W}`` as observed, newest
+                first, with ``W >= L`` (the dynamics read the first L rows, a closed loop's
+                :meth:`action` the first M, each made continuous by :meth:`window`; rows
+                before the sequence start are ignored).
             u_prev: ``(..., U)`` the previous action ``u_{t-1}``.
             input_stats: the transition inputs' standardisation.
             t: the step index (an int or a traced scalar): ``z_0 ~ pi`` at t = 0 and the
@@ -316,7 +352,7 @@ class RARHMM:
         log_T = self.transitions.log_trans(params,
                                            input_stats(jnp.concatenate([window[..., 0, :],
                                                                         u_prev], -1)))
-        mean = self.dynamics.mean(params, self.dynamics.features(window[..., :L, :], u_prev))
+        mean = self.dynamics.mean(params, self.dyn_features(window, u_prev))
         cov = self.dynamics.covariance(params)
         if t is not None:
             log_T = jnp.where(t == 0, self.initial.log_pi0(params), log_T)  # every row: pi
@@ -338,8 +374,7 @@ class RARHMM:
         """Closed loop: the distribution of ``u_t`` given ``z_t = k``, the new state ``x_t
         (..., D)`` and the window of :meth:`step` ``(..., W, D)`` (W >= M): ``(mean (..., K, U),
         cov (K, U, U))``. It applies for t >= M; the first M actions are conditioned on."""
-        M = self.controls.lags
-        G = self.controls.features(x, window[..., :M, :])
+        G = self.ctrl_features(x, window)
         return self.controls.mean(params, G), self.controls.covariance(params)
 
     def _generate(self, act, input_stats, num_sequences, num_steps, pooled):
@@ -630,6 +665,15 @@ class _GivenBefore(MaskedDistribution):
 def _log_marginal(log_pi0, log_trans, log_lik, lengths):
     """(N,) log p(sequence) by the scan forward filter (jittable, no value checks)."""
     return inference.filter_batch_kernel(log_pi0, log_trans, log_lik, lengths).log_marginal
+
+
+def lagged(x, size: int, newest: int = 1):
+    """``x (N, T, D)`` -> ``(N, T, size, D)``: at step t the states ``x_{t-newest}, ...,
+    x_{t-newest-size+1}``, newest first (rolled round the start: the rows of the first steps
+    hold wrapped-around values, which the callers mask)."""
+    if size == 0:
+        return jnp.zeros(x.shape[:2] + (0, x.shape[-1]), x.dtype)
+    return jnp.stack([jnp.roll(x, i, axis=1) for i in range(newest, newest + size)], axis=2)
 
 
 @functools.lru_cache(maxsize=64)

@@ -33,7 +33,7 @@ from .components import AutoRegressive
 from .data import Standardization, is_int
 from .fit.result import FitResult
 from .forecast import check_clip
-from .model import RARHMM, Design, compiled_design
+from .model import RARHMM, Design, compiled_design, lagged
 
 DEFAULT_TRAJECTORIES = 1000  # per start, when num_samples_per_draw is not given
 
@@ -150,7 +150,7 @@ def _sample_design(spec: RARHMM, draws: dict, d: Design, key, horizon: int, num_
     a flat one 0.3 s). Regimes are drawn by Gumbel-max on the log probabilities."""
     N, T, D = d.obs.shape
     K, L, H, S = spec.num_states, spec.dynamics.lags, horizon, num_samples
-    hist = jnp.stack([jnp.roll(d.obs, l, axis=1) for l in range(L)], axis=2)  # (N, T, L, D)
+    hist = lagged(d.obs, L, 0)  # (N, T, L, D): x_t, ..., x_{t-L+1}
     idx = jnp.clip(jnp.arange(T)[:, None] + jnp.arange(H)[None, :], 0, T - 1)  # (T, H)
     fut = jnp.moveaxis(d.act[:, idx], 2, 0)  # (H, N, T, U): the action of step h, per start
     each = lambda f: jax.vmap(jax.vmap(jax.vmap(f)))  # noqa: E731  over (S, N, T)
@@ -166,7 +166,7 @@ def _sample_design(spec: RARHMM, draws: dict, d: Design, key, horizon: int, num_
             row = spec.transitions.log_trans(params, d.input_stats(
                 jnp.concatenate([h[0], u])))[z]
             z = jnp.argmax(row + g)
-            x = spec.dynamics.mean(params, spec.dynamics.features(h, u))[z] + chol[z] @ e
+            x = spec.dynamics.mean(params, spec.dyn_features(h, u))[z] + chol[z] @ e
             x = spec.wrap(d.input_stats.bound(x, clip))
             return jnp.concatenate([x[None], h[:-1]]), z, x
 

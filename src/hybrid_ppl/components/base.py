@@ -138,13 +138,12 @@ class DynamicsComponent(Protocol):
 
     lags: int
 
-    def design(self, obs, act) -> jax.Array:
-        """Regression features of every step: ``obs (N, T, D)``, ``act (N, T, U)`` -> ``(N, T,
-        F)`` (rows t < L are ignored)."""
-
     def features(self, history, u) -> jax.Array:
-        """The same features of one step from ``history (..., L, D)`` (newest first) and
-        ``u (..., U)`` = u_{t-1} -> ``(..., F)`` (the generative step and the rollouts)."""
+        """Regression features of one step from ``history (..., L, D)`` (x_{t-1}, ..., x_{t-L},
+        newest first) and ``u (..., U)`` = u_{t-1} -> ``(..., F)``. The model builds every
+        step's window itself (``RARHMM.dyn_features``: the design of every step, the
+        generative step, the rollouts), with a declared angle's lags made continuous
+        (``RARHMM.window``), so a component needs no knowledge of angles."""
 
     def mean(self, params: Params, X) -> jax.Array:
         """``X (..., F)`` -> ``(..., K, D)`` the location of x_t per regime."""
@@ -189,11 +188,9 @@ class ControlsComponent(Protocol):
 
     lags: int
 
-    def design(self, obs) -> jax.Array:
-        """``obs (N, T, D)`` -> ``(N, T, G)`` the features of every step (rows t < M ignored)."""
-
     def features(self, x, history) -> jax.Array:
-        """``x (..., D)`` and ``history (..., M, D)`` (x_{t-1}, ..., x_{t-M}) -> ``(..., G)``."""
+        """``x (..., D)`` and ``history (..., M, D)`` (x_{t-1}, ..., x_{t-M}) -> ``(..., G)``,
+        for one step; the model builds every step's window (``RARHMM.ctrl_features``)."""
 
     def mean(self, params: Params, G) -> jax.Array:
         """``(..., G)`` -> ``(..., K, U)``."""

@@ -27,7 +27,12 @@ register_site_dims({"ctrl_weights": ("state", "act_dim", "ctrl_feature"),
 @dataclass(frozen=True)
 class LinearFeedback:
     """Args: degree of phi; lags M (0 = Markovian, 1 = the paper's 1-step auto-regressive);
-    affine (include k); prior."""
+    affine (include k); prior.
+
+    With a spec's angles (``RARHMM(angles=...)``) ``phi`` sees the angle of ``x_t`` as observed,
+    wrapped (a controller on the wrapped angle, as the paper's in its coordinates), and the
+    lags ``x_{t-1}, ..., x_{t-M}`` unwrapped onto it in turn (``RARHMM.window``), so a term
+    such as ``H (x_t - x_{t-1})``, a velocity, does not jump where the angle wraps."""
 
     degree: int = 1
     lags: int = 0
@@ -59,14 +64,6 @@ class LinearFeedback:
 
     def num_features(self, obs_dim: int) -> int:
         return self.features(jnp.zeros((obs_dim,)), jnp.zeros((self.lags, obs_dim))).shape[-1]
-
-    def design(self, obs):
-        """(N, T, G) features for every step; rows t < M are zero."""
-        T, D = obs.shape[1], obs.shape[2]
-        hist = jnp.stack([jnp.roll(obs, m, axis=1) for m in range(1, self.lags + 1)], axis=2) \
-            if self.lags else jnp.zeros(obs.shape[:2] + (0, D))
-        X = self.features(obs, hist)
-        return jnp.where((jnp.arange(T) >= self.lags)[None, :, None], X, 0.0)
 
     def sample(self, num_states: int, obs_dim: int, act_dim: int) -> dict:
         return self.prior.sample(_PREFIX, num_states, act_dim, self.num_features(obs_dim))

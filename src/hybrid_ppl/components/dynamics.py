@@ -69,15 +69,6 @@ class AutoRegressive:
             parts.append(jnp.ones(u.shape[:-1] + (1,)))
         return jnp.concatenate(parts, -1)
 
-    def design(self, obs, act):
-        """Features for every step of padded ``obs (N, T, D)``, ``act (N, T, U)`` -> (N, T, F);
-        rows t < L are zero (those steps belong to the initial state)."""
-        N, T, D = obs.shape
-        L = self.lags
-        hist = jnp.stack([jnp.roll(obs, l, axis=1) for l in range(1, L + 1)], axis=2)
-        X = self.features(hist, jnp.roll(act, 1, axis=1))
-        return jnp.where((jnp.arange(T) >= L)[None, :, None], X, 0.0)
-
     def sample(self, num_states: int, obs_dim: int, act_dim: int,
                pooled: PooledFit | None = None) -> dict:
         F = self.num_features(obs_dim, act_dim)

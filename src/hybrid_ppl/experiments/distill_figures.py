@@ -55,7 +55,7 @@ def regime_field(fit: FitResult, system, states, umax, closed_loop: bool):
         z = _stationary_regime(fit, x, zero)
         if not closed_loop:
             return z, zero
-        G = spec.controls.features(x, jnp.broadcast_to(x, (spec.controls.lags, x.shape[0])))
+        G = spec.ctrl_features(x, jnp.broadcast_to(x, (spec.controls.lags, x.shape[0])))
         u = jnp.clip(spec.controls.mean(fit.params, G)[z], -umax, umax)
         return _stationary_regime(fit, x, u), u
 
@@ -69,7 +69,7 @@ def _learned_flow(fit: FitResult, system, states, dt):
     spec = fit.spec
     obs = system.observe(jnp.asarray(states), "trig")
     z, _ = regime_field(fit, system, states, 0.0, closed_loop=False)
-    X = spec.dynamics.features(obs[..., None, :], jnp.zeros(obs.shape[:-1] + (spec.act_dim,)))
+    X = spec.dyn_features(obs[..., None, :], jnp.zeros(obs.shape[:-1] + (spec.act_dim,)))
     nxt = np.asarray(jnp.take_along_axis(spec.dynamics.mean(fit.params, X),
                                          jnp.asarray(z)[..., None, None], axis=-2)[..., 0, :])
     i = system.ANGLE_INDEX  # cos th at trig-observation index i, sin th at i + 1
