@@ -163,13 +163,15 @@ def test_without_angles_the_features_are_the_plain_lags(x64, L):
         h[:, 0], h))
 
 
-W2 = np.array([1.8, -0.8, 0.3, 0.2])  # AR(2) of an angle: x_{t-1}, x_{t-2}, u_{t-1}, 1
+# AR(2) of an angle on the circle: dtheta_t on [cos th1, sin th1, cos d2, sin d2, u_{t-1}, 1],
+# d2 = theta_{t-2} - theta_{t-1}: dtheta_t = sin(dtheta_{t-1}) + 0.3 u + 0.2 (about 1 rad per step)
+W2 = np.array([0.0, 0.0, 0.0, -1.0, 0.3, 0.2])
 SD = 0.01
 
 
 @pytest.fixture(scope="module")
 def ar2_rotor(x64):
-    """A known AR(2) rotor seen by its angle only (about 1 rad per step), and its draws."""
+    """A known AR(2) rotor seen by its angle only, and its draws."""
     spec = hp.ARHMM(1, 1, 1, dynamics=hp.AutoRegressive(lags=2), angles=(0,))
     p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0),
                                                       spec.unit_pooled(SD**2)).items()}
@@ -182,17 +184,18 @@ def ar2_rotor(x64):
 
 
 def one_step_residuals(x, prev, act):
-    """``wrap(x_t - mean_t)`` of the true AR(2) with the numpy window: ``x (..., D)`` the new
-    states, ``prev (..., 2, D)`` their windows as observed, ``act (..., 1)`` u_{t-1}."""
-    w = np_window(prev)
-    mean = W2[0] * w[..., 0, 0] + W2[1] * w[..., 1, 0] + W2[2] * act[..., 0] + W2[3]
-    return wrap(x[..., 0] - mean)
+    """``wrap(x_t - mean_t)`` of the true AR(2) in numpy: ``x (..., D)`` the new states,
+    ``prev (..., 2, D)`` their windows as observed, ``act (..., 1)`` u_{t-1}."""
+    th1, d2 = prev[..., 0, 0], prev[..., 1, 0] - prev[..., 0, 0]
+    feats = np.stack([np.cos(th1), np.sin(th1), np.cos(d2), np.sin(d2), act[..., 0],
+                      np.ones_like(th1)], -1)
+    return wrap(x[..., 0] - th1 - feats @ W2)
 
 
 def test_samplers_with_two_lags_unwrap_the_window(ar2_rotor):
     """``FitResult.sample``, ``Predictive(spec.model)`` and ``hp.forecast_draws`` (lags = 2) all
-    draw each step around the numpy AR(2) mean of the unwrapped window: every residual is
-    within 6 noise sd (an older lag left wrapped would put it off by 0.8 * 2 pi, wrapped)."""
+    draw each step around the numpy AR(2) mean of the window on the circle: every residual is
+    within 6 noise sd."""
     fit, act = ar2_rotor
     spec = fit.spec
     _, x, _ = fit.sample(seed=0, num_steps=40, num_sequences=3, act=act)
@@ -233,7 +236,7 @@ def test_controller_with_two_lags_unwraps_its_windows(x64):
     p = {k: np.asarray(v) for k, v in spec.init_params(jax.random.key(0), d.pooled).items()}
     p["ctrl_weights"] = rng.normal(size=p["ctrl_weights"].shape)
     p["dyn_weights"] = p["dyn_weights"] + 0.2 * rng.normal(size=p["dyn_weights"].shape)
-    p["trans_weights"] = rng.normal(size=p["trans_weights"].shape)
+    p["trans_weights"] = 0.1 * rng.normal(size=p["trans_weights"].shape)
     p["dyn_cov"], p["ctrl_cov"] = np.tile(0.3 * np.eye(2), (2, 1, 1)), np.full((2, 1, 1), 30.0)
     fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
                        history=np.zeros(1), input_stats=d.input_stats)
@@ -253,7 +256,10 @@ def test_controller_with_two_lags_unwraps_its_windows(x64):
     assert np.abs(want - plain).max() > 0.1  # the lags do jump on these data
     log_f = np.asarray(fit.filter(obs, u).log_filtered)
     np.testing.assert_allclose(belief, np.exp(log_f), rtol=1e-8, atol=1e-10)
-    assert np.mean((belief > 0.01) & (belief < 0.99)) > 0.2  # the dynamics decide it too
+    swapped = fit.params | {"dyn_weights": fit.params["dyn_weights"][::-1]}
+    other = np.exp(np.asarray(hp.FitResult(spec=spec, params=swapped, history=np.zeros(1),
+                                           input_stats=d.input_stats).filter(obs, u).log_filtered))
+    assert np.abs(other - belief).max() > 0.5  # the dynamics decide it too
 
 
 # ---- 6. angle data outside [-pi, pi) is silently accepted ------------------------------------

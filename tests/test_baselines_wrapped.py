@@ -125,10 +125,14 @@ def test_the_study_fits_wrapped_baselines_only_where_an_angle_wraps():
     assert sysid.FULL.sizes("lstm-wrapped", "pendulum-joint") == sysid.FULL.sizes("lstm", "ball")
     assert sysid.family("gp-wrapped", 0, "pendulum-joint", 2, 1, sysid.FULL) == sysid.family(
         "gp", 0, "pendulum-joint", 2, 1, sysid.FULL)
-    # the HMMs: the paper's spec with the task's wrapped angle among the angles
+    # the HMMs: the paper's spec with the task's wrapped angle among the angles, and their
+    # dynamics shrunk to the pooled fit (on the circle)
     for task, D, angles in (("pendulum-joint", 2, (0,)), ("cartpole-joint", 4, (1,))):
         for m in ("rarhmm", "arhmm"):
             wrapped = sysid.family(f"{m}-wrapped", 5, task, D, 1, sysid.FULL)
             paper = sysid.family(m, 5, task, D, 1, sysid.FULL)
             assert wrapped.spec.angles == angles and paper.spec.angles == ()
-            assert dataclasses.replace(wrapped.spec, angles=()) == paper.spec
+            assert wrapped.spec.dynamics.prior.shrinkage == sysid.WRAPPED_SHRINKAGE
+            assert paper.spec.dynamics.prior.shrinkage == sysid.TASKS[task].shrinkage
+            assert dataclasses.replace(wrapped.spec, angles=(),
+                                       dynamics=paper.spec.dynamics) == paper.spec

@@ -69,7 +69,8 @@ def test_the_specs_angles_are_averaged_on_the_circle():
         return hp.FitResult(spec=spec, history=np.zeros(1), params={
             "init_probs": np.ones(1), "init_weights": np.zeros((1, 1, 1)),
             "init_cov": np.ones((1, 1, 1)), "trans_probs": np.ones((1, 1)),
-            "dyn_weights": np.array([[[1.0, c]]]), "dyn_cov": np.full((1, 1, 1), 0.01)})
+            "dyn_weights": np.array([[[0.0, 0.0, c]]]),  # the increment on [cos, sin, 1]
+            "dyn_cov": np.full((1, 1, 1), 0.01)})
 
     ang = hp.Ensemble([member(0.15), member(-0.15)])
     x = np.mod(np.linspace(2.6, 3.7, 12) + np.pi, 2 * np.pi) - np.pi  # crosses pi

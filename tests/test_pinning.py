@@ -378,7 +378,7 @@ def test_expected_log_trans_equals_direct_sum(kind):
     np.testing.assert_allclose(got1, float(np.sum(xi[0] * log_T[0])), rtol=1e-10)
 
 
-# ---- 4. angles: the dynamics of a wrapped angle are its increments ----------------------------
+# ---- 4. angles: seen on the circle, their increments regressed ----------------------------------
 def _wrap(a):
     return np.mod(a + np.pi, 2 * np.pi) - np.pi
 
@@ -390,22 +390,36 @@ def _rotor_obs(rng, T):
     return np.stack([_wrap(th), rng.normal(0, 1, T)], 1), rng.uniform(-1, 1, (T, U))
 
 
-def _np_window(hist):
-    """States newest first, column 0 (an angle) of each older one unwrapped onto its newer
-    neighbour, in turn; the newest as it is."""
-    out = [np.array(hist[0], float)]
-    for h in hist[1:]:
-        h = np.array(h, float)
-        h[0] = out[-1][0] + _wrap(h[0] - out[-1][0])
-        out.append(h)
-    return out
+def _np_embed(hist):
+    """States newest first; column 0 (an angle) of each becomes the cosine and sine of the
+    newest one's angle, of an older one's offset from it."""
+    return [np.concatenate([[np.cos(h[0] - r), np.sin(h[0] - r)], h[1:]])
+            for h, r in zip(hist, [0.0] + [hist[0][0]] * (len(hist) - 1), strict=True)]
 
 
-def _np_filter_angles(p, x, u, L=1, window=_np_window):
+def _np_circle_mean(p, hist, u, embed=_np_embed):
+    """(K, D) each regime's mean of the next state: the increment of column 0 on top of the
+    newest state's angle."""
+    means = p["dyn_weights"] @ _np_features(embed(hist), u)
+    means[:, 0] += hist[0][0]
+    return means
+
+
+def _circle_params(p, L, rng):
+    """``p`` with each lag's block of dynamics weights widened by a sine column after the
+    angle's (cosine) one: parameters of the spec with ``angles=(0,)``."""
+    W, cols = p["dyn_weights"], []
+    for lag in range(L):
+        block = W[..., lag * D:(lag + 1) * D]
+        cols += [block[..., :1], 0.3 * rng.standard_normal(block[..., :1].shape), block[..., 1:]]
+    return p | {"dyn_weights": np.concatenate(cols + [W[..., L * D:]], -1)}
+
+
+def _np_filter_angles(p, x, u, L=1, embed=_np_embed):
     """The forward algorithm with column 0 an angle: at t >= L the regime's Gaussian is
-    evaluated at ``x_{t-1} + wrap(x_t - x_{t-1})`` in that column, its mean on the features
-    of ``window([x_{t-1}, ..., x_{t-L}])``. Returns the normalised filter ``(T, K)`` and
-    ``log p(x | theta)``."""
+    evaluated at the increment ``wrap(x_t - x_{t-1})`` in that column, its mean on the
+    features of ``embed([x_{t-1}, ..., x_{t-L}])``. Returns the normalised filter ``(T, K)``
+    and ``log p(x | theta)``."""
     log_filt, total = np.zeros((len(x), K)), 0.0
     for t in range(len(x)):
         if t == 0:
@@ -418,8 +432,8 @@ def _np_filter_angles(p, x, u, L=1, window=_np_window):
                               for k in range(K)])
         else:
             y = x[t].copy()
-            y[0] = x[t - 1, 0] + _wrap(x[t, 0] - x[t - 1, 0])
-            X = _np_features(window(list(x[t - 1::-1][:L])), u[t - 1])
+            y[0] = _wrap(x[t, 0] - x[t - 1, 0])
+            X = _np_features(embed(list(x[t - 1::-1][:L])), u[t - 1])
             a = a + np.array([_np_gauss(y, p["dyn_weights"][k] @ X, p["dyn_cov"][k])
                               for k in range(K)])
         norm = np.logaddexp.reduce(a)
@@ -427,104 +441,98 @@ def _np_filter_angles(p, x, u, L=1, window=_np_window):
     return log_filt, total
 
 
-def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data):
-    """``angles=(0,)``: the targets are the increments taken the short way round (brute-force
-    forward algorithm), forecasts are the numpy rollout with the angle wrapped at every step,
-    and the model without angles scores the same data differently (the wraps are real)."""
-    p, _ = switching_data[1]
+def _np_rollout_angles(p, L, x, u, log_filt, t, H):
+    """The mode rollout of the circle model from start t, column 0 wrapped at every step."""
+    hist = [x[t - l] for l in range(L)]
+    z = int(np.argmax(log_filt[t]))
+    preds = []
+    for h in range(H):
+        z = int(np.argmax(np.exp(_np_log_trans(p, hist[0], u[t + h]))[z]))
+        xn = _np_circle_mean(p, hist, u[t + h])[z]
+        xn[0] = _wrap(xn[0])
+        preds.append(xn)
+        hist = [xn] + hist[:-1]
+    return np.array(preds)
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_angles_likelihood_targets_and_forecasts_match_numpy(switching_data, L):
+    """``angles=(0,)``, one and two lags: the likelihood is the forward algorithm on the
+    increments taken the short way round with features on the circle (rtol 1e-10), the targets
+    are those increments, the mode forecasts are the numpy rollout with the angle wrapped at
+    every step, and every draw is wrapped. With two lags, features of the older lag's own
+    angle instead of its offset from the newest score the data clearly differently."""
     rng = np.random.default_rng(3)
+    p = _circle_params(switching_data[L][0], L, rng)
     seqs = [_rotor_obs(rng, T) for T in (30, 24)]
     obs, act = [s[0] for s in seqs], [s[1] for s in seqs]
-    spec = hp.RARHMM(K, D, U, transitions=Linear(), angles=[0])
-    assert spec.angles == (0,)
-    params = {k: jnp.asarray(v) for k, v in p.items()}
-    fit = hp.FitResult(spec=spec, params=params, history=np.zeros(1))
+    spec = hp.RARHMM(K, D, U, transitions=Linear(), dynamics=hp.AutoRegressive(lags=L),
+                     angles=[0])
+    assert spec.angles == (0,) and spec.feature_dim == D + 1
+    fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
+                       history=np.zeros(1))
     ll = fit.log_likelihood(obs, act)
+    absolute = lambda hist: [np.concatenate([[np.cos(h[0]), np.sin(h[0])], h[1:]])  # noqa: E731
+                             for h in hist]
     for n, (x, u) in enumerate(seqs):
-        np.testing.assert_allclose(ll[n], _np_filter_angles(p, x, u)[1], rtol=1e-10)
-    plain = hp.FitResult(spec=hp.RARHMM(K, D, U, transitions=Linear()), params=params,
-                         history=np.zeros(1))
-    assert np.all(np.abs(plain.log_likelihood(obs, act) - ll) > 100)
+        np.testing.assert_allclose(ll[n], _np_filter_angles(p, x, u, L)[1], rtol=1e-10)
+        if L == 2:
+            assert abs(_np_filter_angles(p, x, u, L, absolute)[1] - ll[n]) > 20
     y = np.asarray(spec.targets(jnp.asarray(obs[0])[None]))[0]
-    np.testing.assert_allclose(_wrap(y[:, 0]), obs[0][:, 0], atol=1e-12)
-    assert np.abs(y[1:, 0] - obs[0][:-1, 0]).max() <= np.pi < np.abs(np.diff(obs[0][:, 0])).max()
+    np.testing.assert_allclose(y[1:, 0], _wrap(np.diff(obs[0][:, 0])), atol=1e-12)
     np.testing.assert_array_equal(y[:, 1], obs[0][:, 1])
+    assert np.abs(y[1:, 0]).max() <= np.pi < np.abs(np.diff(obs[0][:, 0])).max()
 
     H = 5
-    pred = fit.forecast(obs, act, horizon=H, clip=None)
+    pred = fit.forecast(obs, act, horizon=H)  # the default clip leaves an angle alone
     x, u = seqs[0]
-    log_filt = _np_filter_angles(p, x, u)[0]
-    for t in range(len(x) - H):
-        ref, _ = _np_rollout(p, 1, x, u, log_filt, t, H, "mode",
-                             lambda v: np.array([_wrap(v[0]), v[1]]))
-        np.testing.assert_allclose(pred[0, t], ref, rtol=1e-9, atol=1e-10)
+    log_filt = _np_filter_angles(p, x, u, L)[0]
+    for t in range(L - 1, len(x) - H):
+        np.testing.assert_allclose(pred[0, t], _np_rollout_angles(p, L, x, u, log_filt, t, H),
+                                   rtol=1e-9, atol=1e-10)
     assert np.all(np.abs(pred[..., 0][~np.isnan(pred[..., 0])]) <= np.pi)
     draws = fit.sample(seed=0, num_steps=40, num_sequences=3, act=np.zeros((3, 40, U)))
     assert np.all((draws[1][..., 0] >= -np.pi) & (draws[1][..., 0] < np.pi))
 
 
-def test_angles_two_lags_likelihood_and_forecasts_match_numpy(switching_data):
-    """``angles=(0,)`` with ``lags=2``: the likelihood is the forward algorithm whose features
-    see x_{t-2} unwrapped onto x_{t-1} (rtol 1e-10), and the mode forecasts are the numpy
-    rollout that unwraps the window and wraps every step. Both differ clearly from their
-    numpy versions without the window's unwrap (the old lags do jump on these data)."""
-    p, _ = switching_data[2]
-    rng = np.random.default_rng(4)
-    seqs = [_rotor_obs(rng, T) for T in (30, 24)]
-    obs, act = [s[0] for s in seqs], [s[1] for s in seqs]
-    spec = hp.RARHMM(K, D, U, transitions=Linear(), dynamics=hp.AutoRegressive(lags=2),
-                     angles=(0,))
-    fit = hp.FitResult(spec=spec, params={k: jnp.asarray(v) for k, v in p.items()},
-                       history=np.zeros(1))
-    ll = fit.log_likelihood(obs, act)
-    for n, (x, u) in enumerate(seqs):
-        np.testing.assert_allclose(ll[n], _np_filter_angles(p, x, u, 2)[1], rtol=1e-10)
-        assert abs(_np_filter_angles(p, x, u, 2, window=list)[1] - ll[n]) > 20
-
-    H = 5
-    pred = fit.forecast(obs, act, horizon=H, clip=None)
-    x, u = seqs[0]
-    log_filt = _np_filter_angles(p, x, u, 2)[0]
-    wrap0 = lambda v: np.array([_wrap(v[0]), v[1]])  # noqa: E731
-    gap = 0.0
-    for t in range(1, len(x) - H):
-        ref, _ = _np_rollout(p, 2, x, u, log_filt, t, H, "mode", wrap0, _np_window)
-        np.testing.assert_allclose(pred[0, t], ref, rtol=1e-9, atol=1e-10)
-        plain, _ = _np_rollout(p, 2, x, u, log_filt, t, H, "mode", wrap0)
-        gap = max(gap, np.abs(_wrap(plain[:, 0] - ref[:, 0])).max())
-    assert gap > 0.1, gap
-    assert np.all(np.abs(pred[..., 0][~np.isnan(pred[..., 0])]) <= np.pi)
-
-
-def test_angles_em_recovers_the_ar2_dynamics_of_a_rotor_seen_by_its_angle_only():
+def test_angles_em_fits_an_ar2_rotor_seen_by_its_angle_only():
     """An angle observed without its velocity, ``theta_t = 1.8 theta_{t-1} - 0.8 theta_{t-2}
-    + 0.3 u_{t-1} + 0.2`` + noise (about 1 rad per step: it wraps every few steps): EM with
-    ``angles=(0,)`` and ``lags=2`` recovers the weights; the paper's model (no angles) sees
-    the jumps in both its target and its older lag and gets them clearly wrong."""
+    + 0.3 u_{t-1} + 0.2`` + noise of 0.01 (about 1 rad per step: it wraps every few steps):
+    with ``angles=(0,)`` and ``lags=2`` the features carry the velocity as the offset of
+    ``theta_{t-2}`` on the circle, so EM's fit forecasts fresh data one step ahead to within
+    twice the noise; the paper's model sees the jumps in its target and its older lag and is
+    off by more than 0.1."""
     rng = np.random.default_rng(5)
-    N, T = 4, 100
-    w = np.array([1.8, -0.8, 0.3, 0.2])  # x_{t-1}, x_{t-2}, u_{t-1}, 1
-    act = rng.uniform(-1, 1, (N, T, 1))
-    th = np.zeros((N, T))
-    th[:, 0] = rng.uniform(-np.pi, np.pi, N)
-    th[:, 1] = th[:, 0] + 1.0
-    for t in range(2, T):
-        th[:, t] = (w[0] * th[:, t - 1] + w[1] * th[:, t - 2] + w[2] * act[:, t - 1, 0] + w[3]
-                    + 0.01 * rng.standard_normal(N))
-    obs = _wrap(th)[..., None]
+
+    def rotor(N, T):
+        act = rng.uniform(-1, 1, (N, T, 1))
+        th = np.zeros((N, T))
+        th[:, 0] = rng.uniform(-np.pi, np.pi, N)
+        th[:, 1] = th[:, 0] + 1.0
+        for t in range(2, T):
+            th[:, t] = (1.8 * th[:, t - 1] - 0.8 * th[:, t - 2] + 0.3 * act[:, t - 1, 0] + 0.2
+                        + 0.01 * rng.standard_normal(N))
+        return _wrap(th)[..., None], act
+
+    obs, act = rotor(4, 100)
     assert np.sum(np.abs(np.diff(obs[..., 0], axis=1)) > np.pi) > 50  # many wraps
-    fits = [hp.ARHMM(1, 1, 1, dynamics=hp.AutoRegressive(lags=2), angles=a)
-            .fit(obs, act, num_iters=5, progress=False) for a in ((0,), ())]
-    err = [np.abs(np.asarray(f.params["dyn_weights"])[0, 0] - w) for f in fits]
-    print("weight errors", err)
-    assert err[0].max() < 0.01, err[0]
-    assert err[1].max() > 0.1, err[1]
+    test, test_act = rotor(2, 60)
+    rmse = []
+    for a in ((0,), ()):
+        fit = hp.ARHMM(1, 1, 1, dynamics=hp.AutoRegressive(lags=2), angles=a).fit(
+            obs, act, num_iters=5, progress=False)
+        err = _wrap(fit.forecast(test, test_act, horizon=1, clip=None)[:, 1:-1, 0, 0]
+                    - test[:, 2:, 0])
+        rmse.append(float(np.sqrt(np.mean(err ** 2))))
+    print("one-step RMSE (angles, none)", rmse)
+    assert rmse[0] < 0.02 and rmse[1] > 0.1, rmse
 
 
 def test_angles_em_recovers_the_dynamics_of_a_wrapping_rotor(tmp_path):
     """theta_t = wrap(theta_{t-1} + 0.5 omega_{t-1}) + noise: EM with ``angles=(0,)`` recovers
-    the linear dynamics of the increments; the paper's model (no angles) must spend its one
-    regime on the wraps and gets them wrong. The spec's angles survive save / load."""
+    the linear dynamics of the increments (no weight on the angle's cosine and sine); the
+    paper's model (no angles) must spend its one regime on the wraps and gets them wrong.
+    The spec's angles survive save / load."""
     rng = np.random.default_rng(11)
     N, T = 6, 120
     A = np.array([[1.0, 0.5], [0.0, 0.95]])
@@ -539,7 +547,8 @@ def test_angles_em_recovers_the_dynamics_of_a_wrapping_rotor(tmp_path):
     fits = [hp.ARHMM(1, 2, 1, angles=a).fit(obs, act, num_iters=20, progress=False)
             for a in ((0,), ())]
     W = [f.dynamics_matrices() for f in fits]
-    np.testing.assert_allclose(W[0]["A"][0, 0], A, atol=0.02)
+    # on [cos theta, sin theta, omega]: the angle's row is its increment, 0.5 omega
+    np.testing.assert_allclose(W[0]["A"][0, 0], [[0.0, 0.0, 0.5], [0.0, 0.0, 0.95]], atol=0.02)
     np.testing.assert_allclose(W[0]["B"][0, :, 0], Bc[:, 0], atol=0.02)
     np.testing.assert_allclose(W[0]["c"][0], Bc[:, 1], atol=0.05)
     assert np.abs(W[1]["A"][0, 0] - A).max() > 0.1

@@ -107,7 +107,7 @@ class HybridPolicy:
         pred = jnp.where(first, spec.initial.log_pi0(params),
                          jax.nn.logsumexp(carry.log_belief[:, None] + log_T, axis=0))
         ll_dyn = spec.dynamics.log_lik(params, spec.dyn_features(hist, u_prev),
-                                       spec.unwrap_onto(x, hist[0]))
+                                       spec.to_target(x, hist[0]))
         ll = jnp.where(carry.t < L, spec.initial.log_lik(params, x), ll_dyn)
         b = pred + ll
         b = b - jax.nn.logsumexp(b)

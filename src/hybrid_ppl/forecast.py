@@ -93,7 +93,7 @@ def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mo
         else:
             b = b @ jnp.exp(log_T)
             x = b @ means
-        x = spec.wrap(input_stats.bound(x, clip))  # near the data, then the angles wrapped
+        x = spec.keep_near(x, input_stats, clip)
         x = x if bounds is None else bounds.apply(x)
         return (jnp.concatenate([x[None], hist[:-1]]), z, b), x
 

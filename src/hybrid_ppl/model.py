@@ -115,14 +115,14 @@ class RARHMM:
         initial: :class:`~hybrid_ppl.components.InitialState`.
         controls: ``None`` (open loop) or :class:`~hybrid_ppl.components.LinearFeedback`.
         angles: the observed columns that are angles wrapped into ``[-pi, pi)`` (as
-            :mod:`hybrid_ppl.envs` observes a joint angle). The dynamics then model their
-            increments taken the short way round (:meth:`targets`): a regime predicts
-            ``x_{t-1} + dx`` and every forecast and sample is wrapped (:meth:`wrap`), so no
-            regime has to learn the jump of 2 pi where the angle wraps. With several lags the
-            features see the lags made continuous (:meth:`window`: ``x_{t-1}`` as observed,
-            each older lag unwrapped onto its newer neighbour), so an AR(2) on an angle
-            observed without its velocity sees no jump either; so do a closed loop's
-            controller lags, unwrapped onto ``x_t``. Default ``()``: none, the paper's model.
+            :mod:`hybrid_ppl.envs` observes a joint angle). The dynamics then see each angle on
+            the circle and regress its increment taken the short way round: the features read
+            ``x_{t-1}``'s angle as its cosine and sine and each older lag's as the cosine and
+            sine of its offset from ``x_{t-1}``'s (:meth:`embed`), and a regime predicts
+            ``x_{t-1} + dx`` (:meth:`targets`, :meth:`dyn_mean`); every forecast and sample is
+            wrapped (:meth:`wrap`). So no regime has to learn the jump of 2 pi where the angle
+            wraps, nor split a swing through ``±pi`` in two. Default ``()``: none, the
+            paper's model.
 
     Any component that follows the contract of its role
     (:mod:`hybrid_ppl.components.base`) plugs in; nothing here knows the library's classes.
@@ -185,21 +185,35 @@ class RARHMM:
         itself when there are none)."""
         return self.angle_box.apply(x) if self.angles else x
 
+    def keep_near(self, x, input_stats: Standardization, clip):
+        """A forecast state ``x (..., D)`` in the training range widened by ``clip``
+        (``input_stats.bound``; None: unbounded), the :attr:`angles` wrapped instead: an
+        angle's range is the circle, whatever arc the training data covered."""
+        near = input_stats.bound(x, clip)
+        return jnp.where(self.angle_box.periodic, self.wrap(x), near) if self.angles else near
+
     def unwrap_onto(self, x, prev):
         """``x (..., D)`` with the :attr:`angles` columns unwrapped onto ``prev (..., D)``,
         ``prev + dx`` with the increment ``dx`` in ``[-pi, pi)`` (``x`` itself when there are
-        none): what the dynamics of step t regress, with ``prev = x_{t-1}``."""
+        none)."""
         if not self.angles:
             return x
         box = self.angle_box
         return jnp.where(box.periodic, prev + box.increment(prev, x), x)
 
+    def to_target(self, x, prev):
+        """What the dynamics regress for ``x_t = x (..., D)`` after ``x_{t-1} = prev``: ``x``,
+        the :attr:`angles` columns replaced by their increment in ``[-pi, pi)``."""
+        if not self.angles:
+            return x
+        box = self.angle_box
+        return jnp.where(box.periodic, box.increment(prev, x), x)
+
     def window(self, hist):
         """``hist (..., W, D)``, states newest first, with the :attr:`angles` columns made
         continuous: the newest row as observed, each older one unwrapped onto its (unwrapped)
-        newer neighbour (:meth:`unwrap_onto`); ``hist`` itself when there are no angles. The
-        one place a lag window is made continuous: the dynamics' and the controls' features
-        of every step read it (:meth:`dyn_features`, :meth:`ctrl_features`)."""
+        newer neighbour (:meth:`unwrap_onto`); ``hist`` itself when there are no angles (what
+        a closed loop's controller reads, :meth:`ctrl_features`)."""
         if not self.angles or hist.shape[-2] < 2:
             return hist
         rows = [hist[..., 0, :]]
@@ -207,11 +221,44 @@ class RARHMM:
             rows.append(self.unwrap_onto(hist[..., i, :], rows[-1]))
         return jnp.stack(rows, -2)
 
+    @property
+    def feature_dim(self) -> int:
+        """The width of one state in the dynamics' features (:meth:`embed`): ``obs_dim``
+        plus one per angle."""
+        return self.obs_dim + len(self.angles)
+
+    def embed(self, hist):
+        """``hist (..., W, D)`` newest first -> ``(..., W, feature_dim)``: each :attr:`angles`
+        column replaced, in place, by the cosine and sine of the newest row's angle and of each
+        older row's offset from it (continuous on the circle, and a velocity's worth of
+        information in the lags); ``hist`` itself when there are no angles."""
+        if not self.angles:
+            return hist
+        ref = jnp.where(jnp.arange(hist.shape[-2])[:, None] > 0, hist[..., :1, :], 0.0)
+        cols = []
+        for i in range(self.obs_dim):
+            c = hist[..., i:i + 1]
+            if i in self.angles:
+                c = c - ref[..., i:i + 1]
+                cols += [jnp.cos(c), jnp.sin(c)]
+            else:
+                cols.append(c)
+        return jnp.concatenate(cols, -1)
+
     def dyn_features(self, hist, u_prev):
         """The dynamics' features of one step: ``hist (..., W, D)`` the history ``x_{t-1},
-        ..., x_{t-W}`` newest first (``W >= L``; the first L rows are read, made continuous
-        by :meth:`window`) and ``u_prev (..., U)`` -> ``(..., F)``."""
-        return self.dynamics.features(self.window(hist[..., : self.dynamics.lags, :]), u_prev)
+        ..., x_{t-W}`` newest first (``W >= L``; the first L rows are read, through
+        :meth:`embed`) and ``u_prev (..., U)`` -> ``(..., F)``."""
+        return self.dynamics.features(self.embed(hist[..., : self.dynamics.lags, :]), u_prev)
+
+    def dyn_mean(self, params: dict, hist, u_prev):
+        """``(..., K, D)`` each regime's mean of ``x_t`` from ``hist`` and ``u_prev`` (as
+        :meth:`dyn_features`): the dynamics' mean, plus ``x_{t-1}``'s angles (whose
+        increments the dynamics regress, :meth:`to_target`)."""
+        mean = self.dynamics.mean(params, self.dyn_features(hist, u_prev))
+        if not self.angles:
+            return mean
+        return mean + jnp.where(self.angle_box.periodic, hist[..., None, 0, :], 0.0)
 
     def ctrl_features(self, x, hist):
         """Closed loop: the controls' features of one step from the new state ``x (..., D)``
@@ -226,10 +273,10 @@ class RARHMM:
 
     def targets(self, obs):
         """What the dynamics regress at every step of ``obs (N, T, D)``: ``obs``, the
-        :attr:`angles` columns at ``t >= 1`` unwrapped onto ``x_{t-1}`` (:meth:`unwrap_onto`)."""
+        :attr:`angles` columns at ``t >= 1`` replaced by their increments (:meth:`to_target`)."""
         if not self.angles:
             return obs
-        return obs.at[:, 1:].set(self.unwrap_onto(obs[:, 1:], obs[:, :-1]))
+        return obs.at[:, 1:].set(self.to_target(obs[:, 1:], obs[:, :-1]))
 
     def design(self, batch: Batch, input_stats: Standardization | None = None) -> Design:
         """Features of validated data; ``input_stats`` defaults to this batch's own statistics."""
@@ -269,7 +316,7 @@ class RARHMM:
         data statistics a relative dynamics prior needs (``Design.pooled``)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         params = {**self.initial.sample(K, D), **self.transitions.sample(K, self._in_dim),
-                  **self.dynamics.sample(K, D, U, pooled)}
+                  **self.dynamics.sample(K, D, U, pooled, in_dim=self.feature_dim)}
         if self.controls is not None:
             params.update(self.controls.sample(K, D, U))
         return params
@@ -352,7 +399,7 @@ class RARHMM:
         log_T = self.transitions.log_trans(params,
                                            input_stats(jnp.concatenate([window[..., 0, :],
                                                                         u_prev], -1)))
-        mean = self.dynamics.mean(params, self.dyn_features(window, u_prev))
+        mean = self.dyn_mean(params, window, u_prev)
         cov = self.dynamics.covariance(params)
         if t is not None:
             log_T = jnp.where(t == 0, self.initial.log_pi0(params), log_T)  # every row: pi
@@ -466,7 +513,8 @@ class RARHMM:
         weights, identity gram, noise level ``noise``): for a prior predictive, or for code that
         traces the prior's shapes or supports only."""
         L, D, U = self.dynamics.lags, self.obs_dim, self.act_dim
-        X = jax.eval_shape(self.dynamics.features, jax.ShapeDtypeStruct((L, D), jnp.float64),
+        X = jax.eval_shape(self.dynamics.features,
+                           jax.ShapeDtypeStruct((L, self.feature_dim), jnp.float64),
                            jax.ShapeDtypeStruct((U,), jnp.float64))
         return PooledFit.unit(D, X.shape[-1], noise)
 
@@ -474,7 +522,7 @@ class RARHMM:
         """Prior-mode parameters (used as a template; EM starts from k-means, see fit.em)."""
         K, D, U = self.num_states, self.obs_dim, self.act_dim
         params = {**self.initial.init(K, D), **self.transitions.init(key, K, self._in_dim),
-                  **self.dynamics.init(K, D, U, pooled)}
+                  **self.dynamics.init(K, D, U, pooled, in_dim=self.feature_dim)}
         if self.controls is not None:
             params.update(self.controls.init(K, D, U))
         return params

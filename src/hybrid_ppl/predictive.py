@@ -166,8 +166,8 @@ def _sample_design(spec: RARHMM, draws: dict, d: Design, key, horizon: int, num_
             row = spec.transitions.log_trans(params, d.input_stats(
                 jnp.concatenate([h[0], u])))[z]
             z = jnp.argmax(row + g)
-            x = spec.dynamics.mean(params, spec.dyn_features(h, u))[z] + chol[z] @ e
-            x = spec.wrap(d.input_stats.bound(x, clip))
+            x = spec.dyn_mean(params, h, u)[z] + chol[z] @ e
+            x = spec.keep_near(x, d.input_stats, clip)
             return jnp.concatenate([x[None], h[:-1]]), z, x
 
         def step(carry, inp):

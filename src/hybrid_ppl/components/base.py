@@ -139,11 +139,12 @@ class DynamicsComponent(Protocol):
     lags: int
 
     def features(self, history, u) -> jax.Array:
-        """Regression features of one step from ``history (..., L, D)`` (x_{t-1}, ..., x_{t-L},
+        """Regression features of one step from ``history (..., L, P)`` (x_{t-1}, ..., x_{t-L},
         newest first) and ``u (..., U)`` = u_{t-1} -> ``(..., F)``. The model builds every
         step's window itself (``RARHMM.dyn_features``: the design of every step, the
-        generative step, the rollouts), with a declared angle's lags made continuous
-        (``RARHMM.window``), so a component needs no knowledge of angles."""
+        generative step, the rollouts), with a declared angle seen on the circle
+        (``RARHMM.embed``: ``P = D`` plus one per angle), so a component needs no knowledge of
+        angles."""
 
     def mean(self, params: Params, X) -> jax.Array:
         """``X (..., F)`` -> ``(..., K, D)`` the location of x_t per regime."""
@@ -160,11 +161,14 @@ class DynamicsComponent(Protocol):
     def log_lik(self, params: Params, X, obs) -> jax.Array:
         """``X (..., F)``, ``obs (..., D)`` -> ``(..., K)`` log p(x_t | z_t = k, X_t)."""
 
-    def sample(self, num_states: int, obs_dim: int, act_dim: int, pooled=None) -> Params:
+    def sample(self, num_states: int, obs_dim: int, act_dim: int, pooled=None,
+               in_dim: int | None = None) -> Params:
         """NumPyro sites (``dyn_*``) -> ``{site: value}``; ``pooled`` the data's pooled linear
-        fit (:attr:`~hybrid_ppl.model.Design.pooled`) for a prior relative to the data."""
+        fit (:attr:`~hybrid_ppl.model.Design.pooled`) for a prior relative to the data;
+        ``in_dim`` the width P of a :meth:`features` history row (None: ``obs_dim``)."""
 
-    def init(self, num_states: int, obs_dim: int, act_dim: int, pooled=None) -> Params:
+    def init(self, num_states: int, obs_dim: int, act_dim: int, pooled=None,
+             in_dim: int | None = None) -> Params:
         """Starting values of the same sites (no NumPyro; ``pooled=None``: for shapes)."""
 
     def m_step(self, weights, X, obs, pooled=None, params: Params | None = None
@@ -173,7 +177,8 @@ class DynamicsComponent(Protocol):
         not a dynamics step) over ``X (N, T, F)``, ``obs (N, T, D)``; ``params`` the current
         estimate, at which the E-step was computed."""
 
-    def matrices(self, params: Params, obs_dim: int, act_dim: int) -> dict:
+    def matrices(self, params: Params, obs_dim: int, act_dim: int,
+                 in_dim: int | None = None) -> dict:
         """Named blocks for people (``FitResult.dynamics_matrices``), e.g. ``A``, ``B``, ``c``."""
 
     @property

@@ -70,13 +70,13 @@ class AutoRegressive:
         return jnp.concatenate(parts, -1)
 
     def sample(self, num_states: int, obs_dim: int, act_dim: int,
-               pooled: PooledFit | None = None) -> dict:
-        F = self.num_features(obs_dim, act_dim)
+               pooled: PooledFit | None = None, in_dim: int | None = None) -> dict:
+        F = self.num_features(obs_dim if in_dim is None else in_dim, act_dim)
         return self.prior.sample(_PREFIX, num_states, obs_dim, F, pooled)
 
     def init(self, num_states: int, obs_dim: int, act_dim: int,
-             pooled: PooledFit | None = None) -> dict:
-        F = self.num_features(obs_dim, act_dim)
+             pooled: PooledFit | None = None, in_dim: int | None = None) -> dict:
+        F = self.num_features(obs_dim if in_dim is None else in_dim, act_dim)
         return self.prior.init(_PREFIX, num_states, obs_dim, F, pooled)
 
     def mean(self, params: dict, X):
@@ -103,12 +103,16 @@ class AutoRegressive:
         """``"closed form"``, or L-BFGS steps under a non-conjugate prior."""
         return m_step_route(self.prior)
 
-    def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
-        """Named blocks: ``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)``."""
+    def matrices(self, params: dict, obs_dim: int, act_dim: int,
+                 in_dim: int | None = None) -> dict:
+        """Named blocks: ``A (K, L, D, P)``, ``B (K, D, U)``, ``c (K, D)``, with ``P = in_dim``
+        the width of a state in the features (default ``D``; a spec's angles add their sines,
+        ``RARHMM.embed``)."""
         W = params["dyn_weights"]
         K, D, L = W.shape[0], obs_dim, self.lags
-        A = W[..., : L * D].reshape(K, D, L, D).transpose(0, 2, 1, 3)
-        B = W[..., L * D : L * D + act_dim]
+        P = D if in_dim is None else in_dim
+        A = W[..., : L * P].reshape(K, D, L, P).transpose(0, 2, 1, 3)
+        B = W[..., L * P : L * P + act_dim]
         c = W[..., -1] if self.affine else jnp.zeros((K, D))
         return {"A": A, "B": B, "c": c}
 
@@ -149,10 +153,11 @@ class PolynomialAutoRegressive(AutoRegressive):
             parts.append(jnp.ones(u.shape[:-1] + (1,)))
         return jnp.concatenate(parts, -1)
 
-    def matrices(self, params: dict, obs_dim: int, act_dim: int) -> dict:
+    def matrices(self, params: dict, obs_dim: int, act_dim: int,
+                 in_dim: int | None = None) -> dict:
         """The linear blocks ``A, B, c`` of :meth:`AutoRegressive.matrices` and ``N (K, D,
         M)``, the weights of the monomials of degree >= 2 (in :func:`monomials` order)."""
-        out = super().matrices(params, obs_dim, act_dim)
-        P = self.lags * obs_dim + act_dim
+        out = super().matrices(params, obs_dim, act_dim, in_dim)
+        P = self.lags * (obs_dim if in_dim is None else in_dim) + act_dim
         end = params["dyn_weights"].shape[-1] - int(self.affine)
         return out | {"N": params["dyn_weights"][..., P:end]}

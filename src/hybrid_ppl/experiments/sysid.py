@@ -186,9 +186,12 @@ def scored_tests(entry: dict) -> list[str]:
 
 def stale(entry: dict, task: str) -> bool:
     """Scored with other forecast bounds than the task's (:attr:`Task.clip`,
-    :attr:`Task.limits`), or before a bound existed: the next run recomputes it."""
+    :attr:`Task.limits`), or before a bound existed, or an HMM fitted with another shrinkage
+    than its family's (:func:`shrinkage`): the next run recomputes it."""
     t = TASKS[task]
-    return entry.get("clip") != t.clip or entry.get("limits", False) != t.limits_tag()
+    hmm = "shrinkage" in entry or "test_loglik_per_step" in entry
+    return (entry.get("clip") != t.clip or entry.get("limits", False) != t.limits_tag()
+            or hmm and entry.get("shrinkage") != shrinkage(entry.get("key", ""), task))
 
 
 def simulator(task: str, protocol: Protocol, test=None) -> dict:
@@ -267,6 +270,19 @@ def applies(model: str, task: str) -> bool:
     return model not in WRAPPED or t.limits_tag() == "wrapped"
 
 
+# The wrapped HMM families' shrinkage to the pooled fit: their features see the angle on the
+# circle, where the pooled fit is a smooth global model, as in the trig spaces. Chosen on the
+# 20 independent draws (benchmarks/README.md, "Regimes on the circle"): 50 lowered the mean
+# h = 25 NMSE on every joint setting and left h = 1 level.
+WRAPPED_SHRINKAGE = 50.0
+
+
+def shrinkage(model: str, task: str) -> float:
+    """The (r)AR-HMM dynamics prior's shrinkage of ``model`` on ``task``
+    (:attr:`Task.shrinkage`, or :data:`WRAPPED_SHRINKAGE` for a wrapped HMM family)."""
+    return WRAPPED_SHRINKAGE if model in WRAPPED and model in HMMS else TASKS[task].shrinkage
+
+
 def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
            protocol: Protocol):
     """The spec of one (model, size): an object with ``fit_many(datasets, seed)`` (a wrapped
@@ -274,10 +290,10 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
     and :func:`run_entry` fits it with the task's box)."""
     t = TASKS[task]
     angles = ()
+    prior = replace(AutoRegressive().prior, shrinkage=shrinkage(model, task))
     if model in WRAPPED:
         model = model.removesuffix("-wrapped")
         angles = tuple(int(i) for i in np.flatnonzero(np.asarray(t.bounds().periodic)))
-    prior = replace(AutoRegressive().prior, shrinkage=t.shrinkage)
     dyn = AutoRegressive(prior=prior)
     if model in ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble"):
         if model.startswith("quadratic"):  # regimes quadratic in [x, u] (beyond the paper)
@@ -345,7 +361,7 @@ def run_entry(task: str, model: str, size: int, protocol: Protocol, data=None) -
         ll = [float(np.sum(f.log_likelihood(tobs, tact))) / steps for f in fits]
         entry["test_loglik_per_step"] = _summary(ll, higher_is_better=True)
         entry["converged"] = [bool(f.converged) for f in fits]
-        entry["shrinkage"] = t.shrinkage
+        entry["shrinkage"] = shrinkage(model, task)
     if isinstance(spec, EnsembleEM):
         entry["members"] = spec.members
     return entry

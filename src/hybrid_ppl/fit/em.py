@@ -126,7 +126,8 @@ def kmeans_init(spec: RARHMM, d: Design, key, num_iters: int = 25) -> dict:
     one M-step with hard responsibilities (and hard pairwise counts)."""
     K = spec.num_states
     N, T, D = d.obs.shape
-    pts = jnp.concatenate([d.trans_in, d.dyn_y[:, 1:] - d.obs[:, :-1]], -1)  # (N, T-1, P)
+    steps = spec.unwrap_onto(d.obs[:, 1:], d.obs[:, :-1]) - d.obs[:, :-1]  # x_t - x_{t-1}
+    pts = jnp.concatenate([d.trans_in, steps], -1)  # (N, T-1, P)
     valid = (jnp.arange(1, T)[None, :] < d.lengths[:, None]).reshape(-1)
     flat = pts.reshape(-1, pts.shape[-1])
     w = valid.astype(flat.dtype)

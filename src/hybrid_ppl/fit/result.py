@@ -180,8 +180,10 @@ class FitResult:
 
     # ---- views, persistence, ArviZ ---------------------------------------------------------
     def dynamics_matrices(self) -> dict:
-        """``A (K, L, D, D)``, ``B (K, D, U)``, ``c (K, D)`` and the noise covariance."""
-        out = self.spec.dynamics.matrices(self.params, self.spec.obs_dim, self.spec.act_dim)
+        """``A (K, L, D, P)`` (``P = D``; with angles, on the embedded state, ``RARHMM.embed``),
+        ``B (K, D, U)``, ``c (K, D)`` and the noise covariance."""
+        out = self.spec.dynamics.matrices(self.params, self.spec.obs_dim, self.spec.act_dim,
+                                          in_dim=self.spec.feature_dim)
         return {k: np.asarray(v) for k, v in out.items()} | {
             "cov": np.asarray(self.spec.dynamics.covariance(self.params))
         }
