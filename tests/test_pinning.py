@@ -406,13 +406,24 @@ def _np_circle_mean(p, hist, u, embed=_np_embed):
 
 
 def _circle_params(p, L, rng):
-    """``p`` with each lag's block of dynamics weights widened by a sine column after the
-    angle's (cosine) one: parameters of the spec with ``angles=(0,)``."""
-    W, cols = p["dyn_weights"], []
-    for lag in range(L):
-        block = W[..., lag * D:(lag + 1) * D]
-        cols += [block[..., :1], 0.3 * rng.standard_normal(block[..., :1].shape), block[..., 1:]]
-    return p | {"dyn_weights": np.concatenate(cols + [W[..., L * D:]], -1)}
+    """``p`` with each lag's block of dynamics weights, and the transitions' weights, widened
+    by a sine column after the angle's (cosine) one: parameters of the spec with
+    ``angles=(0,)``."""
+    def widen(W, blocks):
+        cols = []
+        for b in range(blocks):
+            block = W[..., b * D:(b + 1) * D]
+            cols += [block[..., :1], 0.3 * rng.standard_normal(block[..., :1].shape),
+                     block[..., 1:]]
+        return np.concatenate(cols + [W[..., blocks * D:]], -1)
+    return p | {"dyn_weights": widen(p["dyn_weights"], L),
+                "trans_weights": widen(p["trans_weights"], 1)}
+
+
+def _np_circle_trans(p, x, u):
+    """(K, K) log transition probabilities of the linear link reading ``[cos x_0, sin x_0,
+    x_1, u]`` (no standardisation)."""
+    return _np_log_trans(p, np.concatenate([[np.cos(x[0]), np.sin(x[0])], x[1:]]), u)
 
 
 def _np_filter_angles(p, x, u, L=1, embed=_np_embed):
@@ -425,8 +436,8 @@ def _np_filter_angles(p, x, u, L=1, embed=_np_embed):
         if t == 0:
             a = np.log(p["init_probs"])
         else:
-            a = np.logaddexp.reduce(log_filt[t - 1][:, None] + _np_log_trans(p, x[t - 1], u[t - 1]),
-                                    axis=0)
+            a = np.logaddexp.reduce(
+                log_filt[t - 1][:, None] + _np_circle_trans(p, x[t - 1], u[t - 1]), axis=0)
         if t < L:
             a = a + np.array([_np_gauss(x[t], p["init_weights"][k, :, 0], p["init_cov"][k])
                               for k in range(K)])
@@ -447,7 +458,7 @@ def _np_rollout_angles(p, L, x, u, log_filt, t, H):
     z = int(np.argmax(log_filt[t]))
     preds = []
     for h in range(H):
-        z = int(np.argmax(np.exp(_np_log_trans(p, hist[0], u[t + h]))[z]))
+        z = int(np.argmax(np.exp(_np_circle_trans(p, hist[0], u[t + h]))[z]))
         xn = _np_circle_mean(p, hist, u[t + h])[z]
         xn[0] = _wrap(xn[0])
         preds.append(xn)

@@ -103,7 +103,7 @@ class HybridPolicy:
         first = carry.t == 0
         hist = jnp.where(first, jnp.broadcast_to(x, carry.history.shape), carry.history)
         u_prev = carry.last_action
-        log_T = spec.transitions.log_trans(params, stats(jnp.concatenate([hist[0], u_prev])))
+        log_T = spec.transitions.log_trans(params, spec.trans_input(hist[0], u_prev, stats))
         pred = jnp.where(first, spec.initial.log_pi0(params),
                          jax.nn.logsumexp(carry.log_belief[:, None] + log_T, axis=0))
         ll_dyn = spec.dynamics.log_lik(params, spec.dyn_features(hist, u_prev),

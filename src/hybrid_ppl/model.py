@@ -62,8 +62,9 @@ class Design(NamedTuple):
     ``obs (N,T,D)``, ``act (N,T,U)``, ``lengths (N,)``, ``init_mask``/``dyn_mask``/``ctrl_mask``
     ``(N,T)``, ``dyn_X (N,T,F)`` the dynamics' features of every step
     (:meth:`RARHMM.dyn_features` of its lags; zero for t < L), ``dyn_y (N,T,D)`` their targets
-    (``obs``, the angle columns unwrapped: :meth:`RARHMM.targets`), ``trans_in (N,T-1,D+U)``
-    (the *standardised* ``[x_t, u_t]`` that drive ``t -> t+1``), ``ctrl_X (N,T,G)`` the
+    (``obs``, the angle columns' increments: :meth:`RARHMM.targets`), ``trans_in (N,T-1,P+U)``
+    (the *standardised* ``[x_t, u_t]`` that drive ``t -> t+1``, angles on the circle:
+    :meth:`RARHMM.trans_input`), ``ctrl_X (N,T,G)`` the
     controls' features (:meth:`RARHMM.ctrl_features`; zero for t < M), ``input_stats`` the
     :class:`~hybrid_ppl.data.Standardization` used for ``trans_in`` (rollouts standardise their
     own inputs with it) and ``pooled`` (ONE linear fit of the dynamics pooled over the data,
@@ -115,14 +116,15 @@ class RARHMM:
         initial: :class:`~hybrid_ppl.components.InitialState`.
         controls: ``None`` (open loop) or :class:`~hybrid_ppl.components.LinearFeedback`.
         angles: the observed columns that are angles wrapped into ``[-pi, pi)`` (as
-            :mod:`hybrid_ppl.envs` observes a joint angle). The dynamics then see each angle on
-            the circle and regress its increment taken the short way round: the features read
-            ``x_{t-1}``'s angle as its cosine and sine and each older lag's as the cosine and
-            sine of its offset from ``x_{t-1}``'s (:meth:`embed`), and a regime predicts
-            ``x_{t-1} + dx`` (:meth:`targets`, :meth:`dyn_mean`); every forecast and sample is
-            wrapped (:meth:`wrap`). So no regime has to learn the jump of 2 pi where the angle
-            wraps, nor split a swing through ``±pi`` in two. Default ``()``: none, the
-            paper's model.
+            :mod:`hybrid_ppl.envs` observes a joint angle). The model then sees each angle on
+            the circle and regresses its increment taken the short way round: the dynamics'
+            features read ``x_{t-1}``'s angle as its cosine and sine and each older lag's as
+            the cosine and sine of its offset from ``x_{t-1}``'s (:meth:`embed`), the
+            transitions read the cosine and sine too (:meth:`trans_input`), and a regime
+            predicts ``x_{t-1} + dx`` (:meth:`targets`, :meth:`dyn_mean`); every forecast and
+            sample is wrapped (:meth:`wrap`). So no regime has to learn the jump of 2 pi
+            where the angle wraps, nor split a swing through ``±pi`` in two. Default ``()``:
+            none, the paper's model.
 
     Any component that follows the contract of its role
     (:mod:`hybrid_ppl.components.base`) plugs in; nothing here knows the library's classes.
@@ -245,6 +247,20 @@ class RARHMM:
                 cols.append(c)
         return jnp.concatenate(cols, -1)
 
+    def trans_input(self, x, u, input_stats: Standardization):
+        """What the transitions read to drive ``t -> t+1``: the standardised ``[x_t, u_t]``
+        (``x (..., D)``, ``u (..., U)``) with each :attr:`angles` column replaced by the cosine
+        and sine of the angle, as :meth:`embed` -> ``(..., feature_dim + U)``."""
+        z = input_stats(jnp.concatenate([x, u], -1))
+        if not self.angles:
+            return z
+        D = self.obs_dim
+        ang = np.concatenate([[i in self.angles] * (2 if i in self.angles else 1)
+                              for i in range(D)])  # the embedded angle slots
+        state = jnp.where(ang, self.embed(x[..., None, :])[..., 0, :],
+                          self.embed(z[..., None, :D])[..., 0, :])
+        return jnp.concatenate([state, z[..., D:]], -1)
+
     def dyn_features(self, hist, u_prev):
         """The dynamics' features of one step: ``hist (..., W, D)`` the history ``x_{t-1},
         ..., x_{t-W}`` newest first (``W >= L``; the first L rows are read, through
@@ -301,7 +317,7 @@ class RARHMM:
         return Design(
             obs=obs, act=act, lengths=lengths,
             init_mask=valid & (t < L), dyn_mask=dyn_mask, dyn_X=dyn_X, dyn_y=dyn_y,
-            trans_in=stats(jnp.concatenate([obs[:, :-1], act[:, :-1]], -1)),
+            trans_in=self.trans_input(obs[:, :-1], act[:, :-1], stats),
             ctrl_mask=ctrl_mask, ctrl_X=ctrl_X, input_stats=stats,
             pooled=pooled_fit(dyn_X, dyn_y, dyn_mask),
         )
@@ -309,7 +325,7 @@ class RARHMM:
     # ---- the model -------------------------------------------------------------------------
     @property
     def _in_dim(self) -> int:
-        return self.obs_dim + self.act_dim
+        return self.feature_dim + self.act_dim
 
     def sample_params(self, pooled: PooledFit | None = None) -> dict:
         """All parameter sites with their priors; returns ``{site: value}``. ``pooled``: the
@@ -397,8 +413,8 @@ class RARHMM:
         """
         L = self.dynamics.lags
         log_T = self.transitions.log_trans(params,
-                                           input_stats(jnp.concatenate([window[..., 0, :],
-                                                                        u_prev], -1)))
+                                           self.trans_input(window[..., 0, :], u_prev,
+                                                            input_stats))
         mean = self.dyn_mean(params, window, u_prev)
         cov = self.dynamics.covariance(params)
         if t is not None:

@@ -163,8 +163,7 @@ def _sample_design(spec: RARHMM, draws: dict, d: Design, key, horizon: int, num_
         chol = jnp.linalg.cholesky(spec.dynamics.covariance(params))  # (K, D, D)
 
         def move(h, z, u, g, e):  # one trajectory: hist (L, D), regime, u (U,), noise
-            row = spec.transitions.log_trans(params, d.input_stats(
-                jnp.concatenate([h[0], u])))[z]
+            row = spec.transitions.log_trans(params, spec.trans_input(h[0], u, d.input_stats))[z]
             z = jnp.argmax(row + g)
             x = spec.dyn_mean(params, h, u)[z] + chol[z] @ e
             x = spec.keep_near(x, d.input_stats, clip)

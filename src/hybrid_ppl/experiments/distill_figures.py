@@ -39,7 +39,7 @@ def _grid(system, n: int = 41):
 
 def _stationary_regime(fit: FitResult, x, u):
     spec = fit.spec
-    P = jnp.exp(spec.transitions.log_trans(fit.params, fit.input_stats(jnp.concatenate([x, u]))))
+    P = jnp.exp(spec.transitions.log_trans(fit.params, spec.trans_input(x, u, fit.input_stats)))
     w = jax.lax.fori_loop(0, 50, lambda _, w: w @ P, jnp.ones(spec.num_states) / spec.num_states)
     return jnp.argmax(w)
 
