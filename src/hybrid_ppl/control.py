@@ -14,7 +14,7 @@ At every control step t, with the new observation ``x_t``:
 3. action ``u_t = K_{z_t} [phi(x_t), x_{t-1}, ..., x_{t-M}, 1]`` (the regime's mean action), or
    the belief-weighted mean over regimes ``sum_k b_t[k] K_k [...]`` (``choice="average"``, what
    the authors' code deploys), clipped to ``±umax``. Steps t < M see the missing history as
-   copies of ``x_0``; a spec's angles are unwrapped as in the model (:meth:`RARHMM.window`).
+   copies of ``x_0``; a spec's angles are read as in the model (:meth:`RARHMM.ctrl_features`).
 
 Functional core (jittable, vmappable): :attr:`~HybridController.policy` with the carry
 :meth:`HybridController.init`, which plugs into :func:`hybrid_ppl.envs.rollout`

@@ -255,9 +255,9 @@ class RARHMM:
         if not self.angles:
             return z
         D = self.obs_dim
-        ang = np.concatenate([[i in self.angles] * (2 if i in self.angles else 1)
-                              for i in range(D)])  # the embedded angle slots
-        state = jnp.where(ang, self.embed(x[..., None, :])[..., 0, :],
+        is_angle = np.isin(np.arange(D), self.angles)
+        slots = np.repeat(is_angle, 1 + is_angle)  # the angles' cosine and sine in embed's row
+        state = jnp.where(slots, self.embed(x[..., None, :])[..., 0, :],
                           self.embed(z[..., None, :D])[..., 0, :])
         return jnp.concatenate([state, z[..., D:]], -1)
 
@@ -400,9 +400,9 @@ class RARHMM:
         Args:
             params: the parameter sites.
             window: ``(..., W, D)`` the history ``x_{t-1}, ..., x_{t-W}`` as observed, newest
-                first, with ``W >= L`` (the dynamics read the first L rows, a closed loop's
-                :meth:`action` the first M, each made continuous by :meth:`window`; rows
-                before the sequence start are ignored).
+                first, with ``W >= L`` (the dynamics read the first L rows, through
+                :meth:`embed`; a closed loop's :meth:`action` the first M, through
+                :meth:`window`; rows before the sequence start are ignored).
             u_prev: ``(..., U)`` the previous action ``u_{t-1}``.
             input_stats: the transition inputs' standardisation.
             t: the step index (an int or a traced scalar): ``z_0 ~ pi`` at t = 0 and the
