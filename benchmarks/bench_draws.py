@@ -67,8 +67,7 @@ SETTINGS = {  # name: (env, observation, K, hidden, num_steps, horizons)
 
 def angles_of(env, observation) -> tuple[int, ...]:
     """The periodic columns of the system's limits (its wrapped angles), as ``RARHMM(angles=)``."""
-    periodic = hp.envs.limits(env, observation).periodic
-    return () if periodic is None else tuple(np.flatnonzero(periodic).tolist())
+    return hp.envs.limits(env, observation).angles
 
 
 def dynamics(prior, degree: int = 1):

@@ -271,3 +271,12 @@ def test_angle_data_outside_minus_pi_pi_is_rejected(x64):
     spec = hp.ARHMM(1, 2, 1, angles=(0,))
     with pytest.raises(ValueError, match="angles"):
         spec.fit(obs, act, num_iters=2, progress=False)
+
+
+def test_the_systems_box_names_its_angles():
+    """``Box.angles``: the periodic columns of a system's limits, what ``angles=`` declares."""
+    assert hp.envs.limits("cartpole", "joint").angles == (1,)
+    assert hp.envs.limits("pendulum", "joint").angles == (0,)
+    assert hp.envs.limits("pendulum", "trig").angles == ()
+    spec = hp.RARHMM(2, 4, 1, angles=hp.envs.limits("cartpole", "joint").angles)
+    assert spec.angles == (1,) and spec.feature_dim == 5

@@ -63,6 +63,14 @@ class Box(NamedTuple):
     high: jax.Array
     periodic: jax.Array | None
 
+    @property
+    def angles(self) -> tuple[int, ...]:
+        """The periodic columns' indices: what ``RARHMM(angles=...)`` declares (e.g.
+        ``hp.envs.limits("cartpole", "joint").angles == (1,)``)."""
+        if self.periodic is None:
+            return ()
+        return tuple(int(i) for i in np.flatnonzero(np.asarray(self.periodic)))
+
     def apply(self, x):
         """``x (..., D)`` clipped into the box, periodic columns wrapped."""
         if self.periodic is None:

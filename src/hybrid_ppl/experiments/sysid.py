@@ -293,7 +293,7 @@ def family(model: str, size: int, task: str, obs_dim: int, act_dim: int,
     prior = replace(AutoRegressive().prior, shrinkage=shrinkage(model, task))
     if model in WRAPPED:
         model = model.removesuffix("-wrapped")
-        angles = tuple(int(i) for i in np.flatnonzero(np.asarray(t.bounds().periodic)))
+        angles = t.bounds().angles
     dyn = AutoRegressive(prior=prior)
     if model in ("rarhmm", "ensemble", "quadratic", "quadratic-ensemble"):
         if model.startswith("quadratic"):  # regimes quadratic in [x, u] (beyond the paper)
