@@ -83,8 +83,10 @@ def run_task(task: str, models, num_sets: int, horizons, num_splits: int) -> dic
         spec = sysid.family(name, int(size), task, obs.shape[-1], act.shape[-1], protocol)
         em = isinstance(spec, sysid.EM)
         t0 = time.perf_counter()
+        # a wrapped baseline is fitted with the task's box (a wrapped HMM's spec has the angles)
+        box = {"bounds": t.bounds()} if name in sysid.WRAPPED and name not in sysid.HMMS else {}
         fits = spec.fit_many([(obs[i], act[i]) for i in idx[:num_splits]],
-                             seed=protocol.fit_seed)
+                             seed=protocol.fit_seed, **box)
         fit_s = time.perf_counter() - t0
         per_set = np.stack([scores(fits, o, a, horizons, em, t)
                             for o, a in sets])  # (S, F, H)
@@ -92,7 +94,8 @@ def run_task(task: str, models, num_sets: int, horizons, num_splits: int) -> dic
                           for f, i in zip(fits, idx[:num_splits], strict=True)])  # (F, H)
         out[m] = {"per_set": per_set.tolist(), "train": train.tolist(), "fit_seconds": fit_s}
         dyn = spec.spec.dynamics if em else None
-        if em and dyn.lags == 1 and getattr(dyn, "degree", 1) == 1:  # a linear rollout
+        if em and dyn.lags == 1 and getattr(dyn, "degree", 1) == 1 and not spec.spec.angles:
+            # a linear rollout of the state itself
             out[m]["oracle_per_set"] = [
                 [oracle_nmse(f, o, a, horizons[-1], t) for f in fits]
                 for o, a in sets]  # (S, F) at the last horizon
