@@ -358,3 +358,18 @@ def test_cli_splits_is_a_usage_error_before_anything_is_written(tmp_path, capsys
               "--out", str(tmp_path / "out"), "--no-cache"])
     assert exit_.value.code == 2 and "--splits" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_parameters_of_another_shape_refused_at_load(tmp_path):
+    """A file whose parameters do not fit its spec (here: saved before the spec's angle was
+    seen on the circle, which widens the dynamics' features) is refused by name at load, not
+    deep inside a compiled forecast."""
+    params = {k: v for k, v in _params().items() if k != "dyn_shared_mean"}
+    fit = _fit(hp.ARHMM(2, 1), params)
+    fit.save(tmp_path / "fit.npz")
+    assert hp.FitResult.load(tmp_path / "fit.npz").spec == fit.spec
+    _rewrite_meta(tmp_path / "fit.npz", lambda m: m.replace('"angles": {"__tuple__": []}',
+                                                            '"angles": {"__tuple__": [0]}'))
+    shapes = r"'dyn_weights' with shape \(2, 1, 2\).*shape \(2, 1, 3\)"
+    with pytest.raises(ValueError, match="path: .*" + shapes):
+        hp.FitResult.load(tmp_path / "fit.npz")

@@ -238,7 +238,9 @@ class FitResult:
                 loc, jnp.asarray(f["input_stats:scale"]),
                 *(jnp.asarray(f[f"input_stats:{k}"]) if f"input_stats:{k}" in f.files else s
                   for k, s in (("low", -inf), ("high", inf))))
-            return cls(spec=_from_json(meta["spec"]), params=params, history=f["history"],
+            spec = _from_json(meta["spec"])
+            _check_shapes(spec, params, path)
+            return cls(spec=spec, params=params, history=f["history"],
                        method=meta["method"], converged=meta["converged"],
                        seconds=meta["seconds"], objectives=f["objectives"],
                        input_stats=stats)
@@ -249,6 +251,17 @@ class FitResult:
         tree = to_datatree(self.spec, draws)
         tree.attrs.update(method=self.method, objective=self.objective)
         return tree
+
+
+def _check_shapes(spec: RARHMM, params: dict, path) -> None:
+    """A ValueError naming the file where a stored parameter's shape is not the spec's (a file
+    written for another shape of the model, e.g. before its angles were seen on the circle)."""
+    want = jax.eval_shape(spec.init_params, jax.random.key(0))
+    for name, value in params.items():
+        if name in want and tuple(value.shape) != tuple(want[name].shape):
+            raise ValueError(f"path: {path} stores {name!r} with shape {tuple(value.shape)}, but "
+                             f"its spec's parameter has shape {tuple(want[name].shape)} (written "
+                             "by another version of the library?)")
 
 
 def to_datatree(spec: RARHMM, draws: dict, groups: dict | None = None):
