@@ -81,8 +81,8 @@ def check_bounds(bounds, dim: int) -> Box | None:
 def _rollout(spec: RARHMM, params, input_stats, hist, log_belief, future_act, mode: str,
              clip: float | None, bounds=None):
     """One start. hist (L, D) newest first, as observed, log_belief (K,), future_act (H, U) ->
-    (H, D); each step is :meth:`RARHMM.step` (its noise covariance unused; it makes the window
-    continuous)."""
+    (H, D); each step is :meth:`RARHMM.step` (its noise covariance unused; it reads the
+    window's angles on the circle)."""
 
     def step(carry, u):
         hist, z, b = carry

@@ -229,22 +229,23 @@ class RARHMM:
         plus one per angle."""
         return self.obs_dim + len(self.angles)
 
-    def embed(self, hist):
+    def embed(self, hist, plain=None):
         """``hist (..., W, D)`` newest first -> ``(..., W, feature_dim)``: each :attr:`angles`
         column replaced, in place, by the cosine and sine of the newest row's angle and of each
         older row's offset from it (continuous on the circle, and a velocity's worth of
-        information in the lags); ``hist`` itself when there are no angles."""
+        information in the lags); the other columns those of ``plain`` (same shape; default
+        ``hist``). ``hist`` itself when there are no angles."""
+        plain = hist if plain is None else plain
         if not self.angles:
-            return hist
+            return plain
         ref = jnp.where(jnp.arange(hist.shape[-2])[:, None] > 0, hist[..., :1, :], 0.0)
         cols = []
         for i in range(self.obs_dim):
-            c = hist[..., i:i + 1]
             if i in self.angles:
-                c = c - ref[..., i:i + 1]
+                c = hist[..., i:i + 1] - ref[..., i:i + 1]
                 cols += [jnp.cos(c), jnp.sin(c)]
             else:
-                cols.append(c)
+                cols.append(plain[..., i:i + 1])
         return jnp.concatenate(cols, -1)
 
     def trans_input(self, x, u, input_stats: Standardization):
@@ -255,10 +256,7 @@ class RARHMM:
         if not self.angles:
             return z
         D = self.obs_dim
-        is_angle = np.isin(np.arange(D), self.angles)
-        slots = np.repeat(is_angle, 1 + is_angle)  # the angles' cosine and sine in embed's row
-        state = jnp.where(slots, self.embed(x[..., None, :])[..., 0, :],
-                          self.embed(z[..., None, :D])[..., 0, :])
+        state = self.embed(x[..., None, :], plain=z[..., None, :D])[..., 0, :]
         return jnp.concatenate([state, z[..., D:]], -1)
 
     def dyn_features(self, hist, u_prev):
